@@ -30,6 +30,12 @@ __all__ = ["KnodeLayout", "pack_theta", "residual_casadi_function", "unpack_thet
 
 @dataclass(frozen=True)
 class KnodeLayout:
+    """Width of the hidden layer and sizes of ``[x; u]`` (n_in) and ``x`` (n_out).
+
+    Defaults are the full-state model (13 + 4 → 13); the ground station's acceleration
+    model is ``KnodeLayout(hidden=4, n_in=9, n_out=6)`` (state [p, v], input a).
+    """
+
     hidden: int
     n_in: int = STATE_DIM + INPUT_DIM
     n_out: int = STATE_DIM
@@ -37,6 +43,19 @@ class KnodeLayout:
     def __post_init__(self) -> None:
         if self.hidden < 1:
             raise ValueError(f"KNODE hidden width must be at least 1, got {self.hidden}")
+        if not 0 < self.n_out < self.n_in:
+            raise ValueError(
+                f"KNODE needs 0 < n_out < n_in, got n_in={self.n_in}, n_out={self.n_out}"
+            )
+
+    @property
+    def state_dim(self) -> int:
+        """The residual is added to ẋ, so its output has the state's size."""
+        return self.n_out
+
+    @property
+    def input_dim(self) -> int:
+        return self.n_in - self.n_out
 
     @property
     def shapes(self) -> dict[str, tuple[int, ...]]:
@@ -80,13 +99,13 @@ def unpack_theta(layout: KnodeLayout, theta: np.ndarray) -> dict[str, np.ndarray
 
 
 def residual_casadi_function(layout: KnodeLayout) -> ca.Function:
-    """``d_theta(x[13], u[4], theta[P]) -> d[13]``, a standalone SX function.
+    """``d_theta(x[n_out], u[n_in - n_out], theta[P]) -> d[n_out]``, a standalone SX function.
 
     Keep it a separate Function called from integrators: inlining it into a fully expanded
     problem made code generation run gcc out of memory (notes/performance.md).
     """
-    x = ca.SX.sym("x", STATE_DIM)
-    u = ca.SX.sym("u", INPUT_DIM)
+    x = ca.SX.sym("x", layout.state_dim)
+    u = ca.SX.sym("u", layout.input_dim)
     theta = ca.SX.sym("theta", layout.n_params)
     blocks, k = {}, 0
     for name, shape in layout.shapes.items():

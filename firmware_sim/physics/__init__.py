@@ -1,0 +1,1 @@
+"""Physics of the true vehicle: integrator, rigid body, rotors."""

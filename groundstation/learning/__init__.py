@@ -1,0 +1,1 @@
+"""Learning the KNODE residual: datasets, offline training, online relearning."""
