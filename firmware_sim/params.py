@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
 from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
@@ -54,14 +54,15 @@ class VehicleParams:
     """Inertia about the centre of mass in the body frame, kg·m² (symmetric, positive definite)."""
     rotor: RotorParams
 
-    @model_validator(mode="after")
-    def _inertia_valid(self) -> VehicleParams:
-        J = np.array(self.inertia_kgm2)
+    @field_validator("inertia_kgm2")
+    @classmethod
+    def _inertia_valid(cls, value: tuple[Vec3, Vec3, Vec3]) -> tuple[Vec3, Vec3, Vec3]:
+        J = np.array(value)
         if not np.allclose(J, J.T, rtol=0, atol=1e-12 * np.abs(J).max()):
-            raise ValueError("inertia_kgm2 must be symmetric")
+            raise ValueError("must be symmetric")
         if np.linalg.eigvalsh(J).min() <= 0:
-            raise ValueError("inertia_kgm2 must be positive definite")
-        return self
+            raise ValueError("must be positive definite (all eigenvalues > 0)")
+        return value
 
     @property
     def inertia(self) -> np.ndarray:
