@@ -1,13 +1,102 @@
-"""``firmware-sim``: the SITL vehicle emulator (see issue: SITL vehicle emulator)."""
+"""``firmware-sim``: run the SITL vehicle emulator (MAVLink vehicle + Zenoh mocap).
+
+    firmware-sim [--config FILE] [--vehicle FILE] [--firmware FILE] [--scenario FILE]
+                 [--mavlink udpin:127.0.0.1:14540] [--zenoh tcp/127.0.0.1:7447]
+                 [--lockstep] [--tlog FILE] [--duration S] [--log-level LEVEL]
+
+Options override the config file (``configs/emulator/default.toml`` unless ``--config``).
+Logs go to stderr. SIGINT and SIGTERM stop the loop, close the sockets and exit with 0.
+Exit codes: 0 clean stop, 1 runtime failure (e.g. a port in use), 2 bad arguments or config.
+"""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import logging
+import signal
 import sys
+import threading
+
+from firmware_sim.config import ConfigError
+
+log = logging.getLogger("firmware_sim")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="firmware-sim", description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="default", help="emulator config (name or TOML path)")
+    p.add_argument("--vehicle", help="vehicle truth TOML (or a name under configs/vehicles)")
+    p.add_argument("--firmware", help="firmware TOML (or a name under configs/firmware)")
+    p.add_argument("--scenario", help="scenario TOML (or a name under configs/scenarios)")
+    p.add_argument("--mavlink", help="udpin:HOST:PORT or udpout:HOST:PORT")
+    p.add_argument("--zenoh", help="Zenoh endpoint the mocap publisher listens on")
+    p.add_argument("--lockstep", action="store_true", help="advance only on setpoints")
+    p.add_argument("--tlog", help="write a .tlog of all MAVLink traffic")
+    p.add_argument("--duration", type=float, help="stop after this much simulation time, s")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def config_from_args(args: argparse.Namespace):
+    """The emulator config: the file, then the command-line overrides."""
+    from firmware_sim.emulator import load_emulator_config
+
+    cfg = load_emulator_config(args.config)
+    top = {k: getattr(args, k) for k in ("vehicle", "firmware", "scenario") if getattr(args, k)}
+    if args.lockstep:
+        top["lockstep"] = True
+    link = {}
+    if args.mavlink:
+        link["mavlink"] = args.mavlink
+    if args.tlog:
+        link["tlog"] = args.tlog
+    if link:
+        top["link"] = dataclasses.replace(cfg.link, **link)
+    if args.zenoh:
+        top["mocap"] = dataclasses.replace(cfg.mocap, zenoh=args.zenoh)
+    return dataclasses.replace(cfg, **top) if top else cfg
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("firmware-sim: the vehicle endpoint is not built yet", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        stream=sys.stderr,
+        level=args.log_level,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        from firmware_sim.emulator import Emulator
+        from firmware_sim.vehicle import parse_address
+
+        cfg = config_from_args(args)
+        parse_address(cfg.link.mavlink)
+        emu = Emulator(cfg)
+    except (ConfigError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    stop = threading.Event()
+
+    def _stop(signum, _frame):
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    try:
+        with emu:
+            emu.run(stop, duration_s=args.duration)
+    except OSError as exc:
+        log.error("cannot run the emulator: %s", exc)
+        return 1
+    ep = emu.endpoint
+    log.info(
+        "stopped at t=%.3f s after %d periods; rejected inputs: %s",
+        emu.core.t_s,
+        emu.periods,
+        dict(ep.counters) | {r.value: n for r, n in emu.core.commander.rejected.items()},
+    )
+    return 0
 
 
 if __name__ == "__main__":

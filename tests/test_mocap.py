@@ -1,0 +1,143 @@
+"""Mocap: CDR PoseStamped layout, the noise/latency/dropout model, and the 100 Hz Zenoh stream."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from firmware_sim.emulator import Emulator, EmulatorConfig
+from firmware_sim.mocap import (
+    MocapModel,
+    MocapParams,
+    PoseSample,
+    decode_pose_stamped,
+    encode_pose_stamped,
+    mocap_key,
+    zenoh_loopback_config,
+)
+from firmware_sim.rotation import quat_from_axis_angle
+from firmware_sim.state import hover_state
+from firmware_sim.vehicle import LinkParams
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_cdr_pose_stamped_byte_layout():
+    q = quat_from_axis_angle([0.0, 1.0, 0.0], 0.3)
+    sample = PoseSample(7, 12.25, np.array([1.0, -2.0, 3.5]), q)
+    buf = encode_pose_stamped(sample, "world")
+    assert buf[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation
+    assert len(buf) == 84
+    # Hand-decoded: int32 sec, uint32 nanosec, uint32 len + "world\0", pad to 8, 7 doubles.
+    sec, nsec, n = struct.unpack_from("<iII", buf, 4)
+    assert (sec, nsec, n) == (12, 250_000_000, 6)
+    assert buf[16:22] == b"world\x00"
+    values = struct.unpack_from("<7d", buf, 4 + 24)
+    np.testing.assert_array_equal(values[:3], [1.0, -2.0, 3.5])
+    np.testing.assert_array_equal(values[3:], [q[1], q[2], q[3], q[0]])  # ROS x, y, z, w
+    stamp, p, q_back, frame = decode_pose_stamped(buf)
+    assert stamp == 12.25 and frame == "world"
+    np.testing.assert_array_equal(p, sample.position_world_m)
+    np.testing.assert_array_equal(q_back, q)
+
+
+def test_model_samples_at_rate_on_sim_time():
+    m = MocapModel(MocapParams())
+    x = hover_state((0, 0, 1))
+    taken = [m.measure(k * 0.002, x) for k in range(500)]  # 1 s of plant ticks
+    got = [s for s in taken if s is not None]
+    assert len(got) == 100
+    np.testing.assert_allclose([s.stamp_s for s in got], 0.01 * np.arange(100), atol=1e-12)
+    assert [s.seq for s in got] == list(range(100))
+
+
+def test_model_noise_dropouts_and_latency_statistics():
+    p = MocapParams(
+        position_noise_std_m=0.002,
+        attitude_noise_std_rad=0.01,
+        dropout_probability=0.1,
+        latency_s=0.02,
+        seed=3,
+    )
+    m = MocapModel(p)
+    x = hover_state((1.0, 2.0, 3.0))
+    n = 5000
+    released = []
+    for k in range(n):
+        t = k * 0.01
+        m.measure(t, x)
+        out = m.ready(t)
+        released.extend((t, s) for s in out)
+    samples = [s for _, s in released]
+    # Dropouts: binomial(5000, 0.1) -> 500 ± 3σ (σ ≈ 21).
+    assert abs(m.dropped - 500) < 64
+    assert len(samples) + m.dropped == n - 2  # the last two are still in flight (20 ms)
+    err = np.array([s.position_world_m - x[0:3] for s in samples])
+    assert np.std(err, axis=0) == pytest.approx([0.002] * 3, rel=0.06)
+    assert np.abs(np.mean(err, axis=0)).max() < 4 * 0.002 / np.sqrt(len(samples))
+    angles = [2 * np.arccos(min(1.0, abs(s.q_wxyz[0]))) for s in samples]
+    # |rotation| of a 3D Gaussian rotation vector: Maxwell, mean 2σ sqrt(2/π).
+    assert np.mean(angles) == pytest.approx(0.01 * 2 * np.sqrt(2 / np.pi), rel=0.05)
+    # Latency: each sample leaves exactly 20 ms after it was measured.
+    np.testing.assert_allclose([t - s.stamp_s for t, s in released], 0.02, atol=1e-9)
+    gaps = np.diff([s.seq for s in samples])
+    assert np.all(gaps >= 1) and np.sum(gaps - 1) == m.dropped
+
+
+def test_realtime_mocap_rate_is_100hz_over_10s():
+    """The issue's realtime test: 100 Hz ± 2 % over 10 s, received over Zenoh."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = EmulatorConfig(
+        vehicle="crazyflie_hil",
+        initial_position_m=(0.0, 0.0, 0.0),
+        link=LinkParams(mavlink="udpin:127.0.0.1:0"),
+        mocap=MocapParams(zenoh=endpoint, body="cf7"),
+    )
+    arrivals: list[float] = []
+    stamps: list[float] = []
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        now = time.monotonic()
+        stamp, *_ = decode_pose_stamped(sample.payload.to_bytes())
+        assert str(sample.encoding).startswith("application/cdr")
+        with lock:
+            arrivals.append(now)
+            stamps.append(stamp)
+
+    with Emulator(cfg) as emu:
+        session = zenoh.open(zenoh_loopback_config(endpoint, "connect"))
+        sub = session.declare_subscriber(mocap_key("cf7"), on_sample)
+        th, stop = emu.start_thread()
+        try:
+            time.sleep(0.5)  # connection and start-up
+            t0 = time.monotonic()
+            time.sleep(10.0)
+            t1 = time.monotonic()
+        finally:
+            stop.set()
+            th.join(5.0)
+            sub.undeclare()
+            session.close()
+    with lock:
+        a = np.array(arrivals)
+        s = np.array(stamps)
+    in_window = (a >= t0) & (a < t1)
+    rate = in_window.sum() / (t1 - t0)
+    print(
+        f"mocap rate over {t1 - t0:.2f} s: {rate:.2f} Hz, clock lateness {emu.clock.late_s:.4f} s"
+    )
+    assert rate == pytest.approx(100.0, rel=0.02)
+    # Stamps are consecutive 10 ms instants (no drops with the default config).
+    np.testing.assert_allclose(np.diff(s[in_window]), 0.01, atol=1e-6)
