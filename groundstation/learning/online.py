@@ -1,0 +1,460 @@
+"""KNODE-MPC-Online: the residual relearned during flight, beside the control loop.
+
+After Jiahao, Chee & Hsieh (CoRL'22, the authors' Online-KNODE-MPC code; see
+notes/performance.md sec. 3): each window of recent deployment data (0.15 s) trains a fresh
+small tanh block with the older blocks frozen; the last ``cascade_len`` blocks are kept and
+summed with weights ``exp((i + 1 − n) / τ)`` (newest 1, then e^(−1/τ), e^(−2/τ); the
+authors use τ = 3). The offline model (``base``), if any, stays underneath with weight 1:
+
+    ẋ = f(x, u) + d_base(x, u) + Σ_i w_i d_i(x, u)
+
+So that the MPC never rebuilds, the whole sum is published as the θ of ONE fixed layout,
+``combined_layout`` (hidden = base.hidden + cascade_len · hidden_per_block): each block's
+normalisation and weight is folded exactly into its rows of W1, b1 and columns of W2, b2,
+and slots of blocks not yet trained are zero (tanh(0) = 0 contributes nothing).
+
+A sample ``(t_k, x_k, u_k)`` is the state measured at ``t_k`` and the input applied FROM
+``t_k`` until the next sample (as in :class:`~groundstation.learning.dataset.FlightData`):
+call ``add_sample(t, x, u)`` after the controller has computed ``u`` for ``x``.
+
+Threading: :meth:`OnlineLearner.add_sample` only puts a copy on a bounded queue
+(``put_nowait``; a full queue drops the sample and counts it, never waits);
+:meth:`OnlineLearner.latest_theta` returns the last published, read-only θ. Training runs in
+a daemon thread (:meth:`start` / :meth:`stop`), or synchronously: :meth:`update_now`, or
+``synchronous=True`` where ``add_sample`` itself trains when a window completes (lockstep
+simulation). The thread shares the GIL with the loop: the loop is slowed by torch's Python
+overhead while an update runs, but never waits for one to finish (measured here: loop-side
+``add_sample`` + ``latest_theta`` median 51 µs, max 4 ms, the GIL switch interval; one update
+of 80 epochs on a 0.15 s window about 0.3–0.45 s on one core).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import queue
+import threading
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from pydantic.dataclasses import dataclass as config_dataclass
+
+from firmware_sim.config import STRICT, find_config, load_toml
+from groundstation.learning.train import SOLVERS, TorchXdot, fit, step
+from groundstation.models.knode import INPUT_GROUPS, MODEL_KINDS, KnodeModel, KnodeResidual
+from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
+
+__all__ = [
+    "OnlineConfig",
+    "OnlineLearner",
+    "UpdateResult",
+    "cascade_weights",
+    "combine_cascade",
+    "load_online_config",
+]
+
+PositiveInt = Annotated[int, Field(ge=1)]
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+@config_dataclass(config=STRICT)
+class OnlineConfig:
+    """Online relearning settings (``configs/learning/*.toml``, table ``[online]``)."""
+
+    hidden_per_block: PositiveInt = 8
+    """Tanh units of each online block."""
+    cascade_len: PositiveInt = 3
+    """Blocks kept in the cascade (authors: 3)."""
+    cascade_tau: PositiveFloat = 3.0
+    """Block i of n weighs exp((i + 1 − n) / cascade_tau) (authors: 3)."""
+    window_s: PositiveFloat = 0.15
+    """Seconds of new data per update (authors: 0.15 s)."""
+    epochs: PositiveInt = 80
+    """Adam passes over a window per update (authors: 80)."""
+    lr: PositiveFloat = 0.01
+    """Adam learning rate (authors: 0.01)."""
+    weight_decay: Annotated[float, Field(ge=0)] = 5e-8
+    """L2 on the new block's weights (authors: 5e-8 online)."""
+    max_gap_s: PositiveFloat = 0.1
+    """A transition longer than this is a gap in the data and is not trained on, s."""
+    queue_size: PositiveInt = 4096
+    """Samples buffered between the loop and the learner."""
+    seed: int = 0
+    """Seed of the blocks' initial weights (block k uses seed + k)."""
+    model_kind: Literal["full", "accel"] = "full"
+    """Layout family when there is no base model."""
+    solver: Literal["rk4", "dopri5"] = "rk4"
+    substeps: PositiveInt = 1
+    rtol: PositiveFloat = 1e-7
+    atol: PositiveFloat = 1e-9
+    std_floor: PositiveFloat = 1e-2
+    """Floor of a block's in_std when there is no base normalisation to reuse (then each
+    block normalises by its window, one std per input group as offline)."""
+    out_scale_floor: PositiveFloat = 1e-3
+    """Floor of a block's out_scale, state-derivative units."""
+    torch_threads: PositiveInt = 1
+    """torch intra-op threads, set by :meth:`OnlineLearner.start` (process-wide in torch)."""
+
+
+def load_online_config(name_or_path: str | Path) -> OnlineConfig:
+    """``configs/learning/<name>.toml`` (or a path), table ``[online]``."""
+    return load_toml(find_config(name_or_path, "learning"), OnlineConfig, section="online")
+
+
+def cascade_weights(n_blocks: int, tau: float) -> np.ndarray:
+    """``w_i = exp((i + 1 − n) / τ)`` for blocks i = 0 (oldest) … n − 1 (newest, weight 1)."""
+    i = np.arange(n_blocks)
+    return np.exp((i + 1 - n_blocks) / tau)
+
+
+def combine_cascade(
+    layout: KnodeLayout,
+    base: tuple[KnodeLayout, np.ndarray] | None,
+    blocks: list[tuple[KnodeLayout, np.ndarray]],
+    weights: np.ndarray,
+    block_hidden: int,
+    norm: dict[str, np.ndarray],
+) -> np.ndarray:
+    """θ of ``layout`` equal to ``d_base + Σ w_i d_i`` (zero-padded slots), exactly.
+
+    With the combined normalisation ``(m, s, o)`` = ``norm`` and a block ``(m_b, s_b, o_b)``:
+    ``W1_b (ξ − m_b)/s_b + b1_b = (W1_b diag(s/s_b)) (ξ − m)/s + b1_b + W1_b (m − m_b)/s_b``,
+    and ``w o_b ⊙ (W2_b h + b2_b) = o ⊙ ((w o_b/o) ⊙ W2_b h + (w o_b/o) ⊙ b2_b)``.
+    """
+    m, s, o = norm["in_mean"], norm["in_std"], norm["out_scale"]
+    W1 = np.zeros((layout.hidden, layout.n_in))
+    b1 = np.zeros(layout.hidden)
+    W2 = np.zeros((layout.n_out, layout.hidden))
+    b2 = np.zeros(layout.n_out)
+    parts = ([(base[0], base[1], 1.0, base[0].hidden)] if base is not None else []) + [
+        (lay, th, float(w), block_hidden) for (lay, th), w in zip(blocks, weights, strict=True)
+    ]
+    row = 0
+    base_hidden = base[0].hidden if base is not None else 0
+    if base_hidden + len(blocks) * block_hidden > layout.hidden:
+        raise ValueError(f"{len(blocks)} blocks do not fit the combined layout {layout}")
+    for lay, th, w, width in parts:
+        if lay.hidden != width or (lay.n_in, lay.n_out) != (layout.n_in, layout.n_out):
+            raise ValueError(f"block layout {lay} does not fit the combined layout {layout}")
+        b = unpack_theta(lay, th)
+        rows = slice(row, row + width)
+        W1[rows] = b["W1"] * (s / b["in_std"])
+        b1[rows] = b["b1"] + b["W1"] @ ((m - b["in_mean"]) / b["in_std"])
+        gain = w * b["out_scale"] / o
+        W2[:, rows] = gain[:, None] * b["W2"]
+        b2 += gain * b["b2"]
+        row += width
+    return pack_theta(
+        layout,
+        {"in_mean": m, "in_std": s, "W1": W1, "b1": b1, "W2": W2, "b2": b2, "out_scale": o},
+    )
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one online update did."""
+
+    version: int
+    """Version of the published θ after the update."""
+    n_transitions: int
+    """Transitions of the window trained on."""
+    loss_before: float
+    """One-step loss on the window before training the new block (older blocks reweighted)."""
+    loss_after: float
+    """The same loss after training."""
+
+
+class OnlineLearner:
+    """Relearns a weighted cascade of residual blocks from deployment data (module docstring).
+
+    ``nominal_xdot`` is the torch nominal f the residual corrects; ``base`` the offline KNODE
+    model (or ``None`` to learn from the nominal model alone). ``seed`` overrides
+    ``config.seed``. ``synchronous=True`` is for lockstep simulation, where no thread runs:
+    :meth:`add_sample` itself trains and publishes as soon as a window is complete (blocking
+    the simulated loop costs no simulated time); new weights are then used from the next
+    control step on.
+    """
+
+    def __init__(
+        self,
+        base: KnodeModel | None,
+        nominal_xdot: TorchXdot,
+        config: OnlineConfig,
+        *,
+        seed: int | None = None,
+        synchronous: bool = False,
+    ):
+        if seed is not None:
+            config = dataclasses.replace(config, seed=seed)
+        self.config = config
+        self.synchronous = synchronous
+        self._f = nominal_xdot
+        self._base = base
+        n_in, n_out = (
+            (base.layout.n_in, base.layout.n_out) if base else MODEL_KINDS[config.model_kind]
+        )
+        base_hidden = base.layout.hidden if base else 0
+        self._kind = base.model_kind if base else config.model_kind
+        self.combined_layout = KnodeLayout(
+            hidden=base_hidden + config.cascade_len * config.hidden_per_block,
+            n_in=n_in,
+            n_out=n_out,
+        )
+        self._block_layout = KnodeLayout(config.hidden_per_block, n_in, n_out)
+        if base is not None:
+            bb = unpack_theta(base.layout, base.theta)
+            self._norm = {k: bb[k].copy() for k in ("in_mean", "in_std", "out_scale")}
+            self._base_net: KnodeResidual | None = base.residual().requires_grad_(False)
+        else:
+            self._norm = {
+                "in_mean": np.zeros(n_in),
+                "in_std": np.ones(n_in),
+                "out_scale": np.ones(n_out),
+            }
+            self._base_net = None
+        self._odeint_kwargs = SOLVERS[config.solver](config)
+        self._blocks: deque[KnodeResidual] = deque(maxlen=config.cascade_len)
+        self._n_trained = 0
+        self._queue: queue.Queue[tuple[float, np.ndarray, np.ndarray]] = queue.Queue(
+            maxsize=config.queue_size
+        )
+        # Samples the learner has taken off the queue (only the learner touches these); sized
+        # for window_s of data at up to 1 kHz.
+        horizon = max(4, math.ceil(config.window_s / 1e-3))
+        self._samples: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=horizon)
+        self._new_since_update = 0.0
+        self._inc_sq_sum = np.zeros(n_out)
+        self._inc_count = 0
+        self._train_lock = threading.Lock()
+        self._publish_lock = threading.Lock()
+        self._version = 0
+        self._theta = self._combined_theta()
+        self.dropped = 0
+        """Samples refused because the queue was full."""
+        self.last_result: UpdateResult | None = None
+        self.last_error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ---- the loop's side: cheap, never blocks -------------------------------------------
+
+    def add_sample(self, t_s: float, x: np.ndarray, u: np.ndarray) -> None:
+        """Queue the state measured at ``t_s`` and the input held from then on."""
+        x = np.array(x, dtype=np.float64)
+        u = np.array(u, dtype=np.float64)
+        lay = self.combined_layout
+        if x.shape != (lay.state_dim,) or u.shape != (lay.input_dim,):
+            raise ValueError(
+                f"online KNODE sample needs x ({lay.state_dim},) and u ({lay.input_dim},), "
+                f"got {x.shape} and {u.shape}"
+            )
+        try:
+            self._queue.put_nowait((float(t_s), x, u))
+        except queue.Full:
+            self.dropped += 1
+        if self.synchronous:
+            self.update_now()
+
+    def latest_theta(self) -> np.ndarray:
+        """θ of :attr:`combined_layout` of the newest published model (read-only array)."""
+        return self._theta
+
+    def latest(self) -> tuple[int, np.ndarray]:
+        """``(version, θ)`` read together."""
+        with self._publish_lock:
+            return self._version, self._theta
+
+    @property
+    def version(self) -> int:
+        """Increments on each published update (0: base model only)."""
+        return self._version
+
+    # ---- the learner's side -------------------------------------------------------------
+
+    def start(self) -> None:
+        """Run updates in a daemon thread until :meth:`stop`."""
+        if self._thread is not None:
+            raise RuntimeError("OnlineLearner already started")
+        if self.synchronous:
+            raise RuntimeError("a synchronous OnlineLearner trains inside add_sample; no thread")
+        torch.set_num_threads(self.config.torch_threads)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="knode-online", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Ask the thread to finish (after the update in progress) and join it."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._ingest(block_s=0.02)
+                if self._window_ready():
+                    self._update()
+            except Exception as exc:  # keep the loop's learner alive; report the fault
+                self.last_error = exc
+
+    def update_now(self) -> UpdateResult | None:
+        """Take queued samples and, if a full new window is there, train and publish now.
+
+        Not while :meth:`start`'s thread runs (one consumer of the queue at a time)."""
+        if self._thread is not None and threading.current_thread() is not self._thread:
+            raise RuntimeError("update_now() while the background learner runs; stop() it first")
+        self._ingest(block_s=None)
+        if not self._window_ready():
+            return None
+        return self._update()
+
+    def _ingest(self, block_s: float | None) -> None:
+        try:
+            item = self._queue.get(timeout=block_s) if block_s else self._queue.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._append(item)
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def _append(self, item: tuple[float, np.ndarray, np.ndarray]) -> None:
+        if self._samples:
+            t_prev, x_prev, _ = self._samples[-1]
+            dt = item[0] - t_prev
+            if dt <= 0:
+                return  # out-of-order or repeated sample
+            if dt <= self.config.max_gap_s:
+                self._new_since_update += dt
+                self._inc_sq_sum += (item[1] - x_prev) ** 2
+                self._inc_count += 1
+        self._samples.append(item)
+
+    def _window_ready(self) -> bool:
+        return self._new_since_update >= self.config.window_s - 1e-9
+
+    def _window(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Transitions (x_k, u_k, Δt_k, x_{k+1}): the latest contiguous ones adding up to at
+        least window_s (all the data since the previous update, in steady state)."""
+        items = list(self._samples)
+        x0, u, dt, x1 = [], [], [], []
+        total = 0.0
+        for (ta, xa, ua), (tb, xb, _) in reversed(list(itertools.pairwise(items))):
+            if total >= self.config.window_s - 1e-9 or not 0 < tb - ta <= self.config.max_gap_s:
+                break
+            x0.append(xa), u.append(ua), dt.append(tb - ta), x1.append(xb)
+            total += tb - ta
+        T = lambda a: torch.tensor(np.array(a[::-1]), dtype=torch.float64)  # noqa: E731
+        return T(x0), T(u), T(dt), T(x1)
+
+    def _cascade_rhs(self, blocks: list[KnodeResidual]) -> TorchXdot:
+        weights = [float(w) for w in cascade_weights(len(blocks), self.config.cascade_tau)]
+        f, base = self._f, self._base_net
+
+        def rhs(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            d = f(x, u)
+            if base is not None:
+                d = d + base(x, u)
+            for w, blk in zip(weights, blocks, strict=True):
+                d = d + w * blk(x, u)
+            return d
+
+        return rhs
+
+    def _update(self) -> UpdateResult:
+        with self._train_lock:
+            cfg = self.config
+            x0, u, dt, x1 = self._window()
+            self._new_since_update = 0.0
+            if x0.shape[0] == 0:
+                raise RuntimeError("online window has no usable transitions (all gaps)")
+            kw = self._odeint_kwargs
+            old = list(self._blocks)[-(cfg.cascade_len - 1) :] if cfg.cascade_len > 1 else []
+            with torch.no_grad():
+                rate = (x1 - step(self._cascade_rhs(old), x0, u, dt, kw)) / dt[:, None]
+            out_scale = np.maximum(rate.pow(2).mean(0).sqrt().numpy(), cfg.out_scale_floor)
+            if self._base is not None:
+                in_mean, in_std = self._norm["in_mean"], self._norm["in_std"]
+            else:
+                xu = torch.cat([x0, u], dim=1).numpy()
+                std = xu.std(0)
+                for g in INPUT_GROUPS.get(self._kind, []):  # as offline: one std per group
+                    std[g] = np.sqrt(np.mean(std[g] ** 2))
+                in_mean, in_std = xu.mean(0), np.maximum(std, cfg.std_floor)
+            gen = torch.Generator().manual_seed(cfg.seed + self._n_trained)
+            new = KnodeResidual.initialised(self._block_layout, in_mean, in_std, out_scale, gen)
+            loss_scale = torch.tensor(
+                np.maximum(np.sqrt(self._inc_sq_sum / max(self._inc_count, 1)), 1e-9),
+                dtype=torch.float64,
+            )
+            blocks = [*old, new]
+            with torch.no_grad():
+                pred = step(self._cascade_rhs(blocks), x0, u, dt, kw)
+                loss_before = float(torch.mean(((pred - x1) / loss_scale) ** 2))
+            history = fit(
+                new,
+                lambda _net: self._cascade_rhs(blocks),
+                torch.stack([x0, x1], dim=1),
+                u[:, None],
+                dt[:, None],
+                loss_scale,
+                epochs=cfg.epochs,
+                batch_size=x0.shape[0],
+                lr=cfg.lr,
+                weight_decay=cfg.weight_decay,
+                odeint_kwargs=kw,
+                generator=gen,
+            )
+            loss_after = history[-1]
+            if not math.isfinite(loss_after):
+                raise RuntimeError("online KNODE update diverged; keeping the previous model")
+            new.requires_grad_(False)
+            self._blocks.append(new)
+            self._n_trained += 1
+            theta = self._combined_theta()
+            with self._publish_lock:
+                self._theta = theta
+                self._version += 1
+                version = self._version
+            self.last_result = UpdateResult(version, int(x0.shape[0]), loss_before, loss_after)
+            return self.last_result
+
+    def _combined_theta(self) -> np.ndarray:
+        blocks = [(self._block_layout, b.theta()) for b in self._blocks]
+        base = (self._base.layout, self._base.theta) if self._base is not None else None
+        theta = combine_cascade(
+            self.combined_layout,
+            base,
+            blocks,
+            cascade_weights(len(blocks), self.config.cascade_tau),
+            self.config.hidden_per_block,
+            self._norm,
+        )
+        theta.setflags(write=False)
+        return theta
+
+    def cascade(self) -> list[tuple[float, np.ndarray]]:
+        """``(weight, θ of the block's own layout)`` for each block, oldest first."""
+        w = cascade_weights(len(self._blocks), self.config.cascade_tau)
+        return [(float(wi), b.theta()) for wi, b in zip(w, self._blocks, strict=True)]
+
+    @property
+    def block_layout(self) -> KnodeLayout:
+        return self._block_layout
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "combined_layout": self.combined_layout,
+            "blocks": len(self._blocks),
+            "version": self._version,
+            "dropped": self.dropped,
+        }
