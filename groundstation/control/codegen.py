@@ -1,0 +1,194 @@
+"""Compile CasADi functions to C with the machine's compiler, cached on disk by content hash.
+
+The RTI back-ends spend their time evaluating the stage dynamics and their Jacobians; compiled
+C is several times faster than CasADi's virtual machine. Compiling a 32-neuron KNODE stage
+takes tens of seconds, so the shared library is cached under a key that hashes everything the
+generated code depends on:
+
+- the serialized CasADi functions (their expression graphs, with every constant baked in:
+  nominal mass and inertia, dt, RK4 substeps, network *layout*; network weights and σ̂ are
+  inputs, so online learning and L1 never recompile),
+- the CasADi version, the compiler command, its version string, the flags and the CPU model
+  (so a cache built with ``-march=native`` is never loaded on another processor).
+
+Cache directory: ``$L1KNODE_CACHE_DIR`` if set, else ``<repo>/.cache/codegen`` (git-ignored).
+Writes are atomic (compile to a temporary name, then ``os.replace``), so two processes that
+compile the same key at once both end up loading a complete library.
+
+A machine without a C compiler (or with ``enabled=False``) gets the uncompiled CasADi
+functions back and, once per process, a :class:`CodegenUnavailableWarning` that says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = [
+    "CACHE_ENV_VAR",
+    "STATS",
+    "CodegenError",
+    "CodegenStats",
+    "CodegenUnavailableWarning",
+    "cache_dir",
+    "cache_key",
+    "compile_functions",
+    "find_compiler",
+]
+
+CACHE_ENV_VAR = "L1KNODE_CACHE_DIR"
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+_DEFAULT_FLAGS = ("-O1",)
+
+
+class CodegenError(RuntimeError):
+    """The compiler ran but failed; the message carries its output."""
+
+
+class CodegenUnavailableWarning(RuntimeWarning):
+    """No C compiler was found: the slower, uncompiled CasADi functions are used instead."""
+
+
+@dataclass
+class CodegenStats:
+    """Process-wide counters, so tests and benchmarks can see what was compiled or loaded."""
+
+    compiled: int = 0
+    """Shared libraries built by running the compiler."""
+    loaded_from_cache: int = 0
+    """Shared libraries found in the cache and loaded without compiling."""
+    uncompiled: int = 0
+    """Requests served with uncompiled functions (no compiler, or codegen disabled)."""
+    compile_time_s: float = 0.0
+    """Wall time spent in the compiler, s."""
+    keys: list[str] = field(default_factory=list)
+    """Cache keys compiled in this process, in order."""
+
+
+STATS = CodegenStats()
+_warned_no_compiler = False
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries live: ``$L1KNODE_CACHE_DIR`` or ``<repo>/.cache/codegen``."""
+    env = os.environ.get(CACHE_ENV_VAR)
+    return Path(env) if env else _REPO_ROOT / ".cache" / "codegen"
+
+
+def find_compiler() -> str | None:
+    """The C compiler to use: ``$CC`` if set and found, else ``gcc`` or ``cc`` on PATH."""
+    for name in (os.environ.get("CC"), "gcc", "cc"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _compiler_version(compiler: str) -> str:
+    try:
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30)
+        return out.stdout.splitlines()[0] if out.stdout else compiler
+    except (OSError, subprocess.SubprocessError):
+        return compiler
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cache_key(
+    functions: Sequence[ca.Function], compiler: str, flags: Sequence[str] = _DEFAULT_FLAGS
+) -> str:
+    """Hash of what the generated library depends on (see the module docstring)."""
+    h = hashlib.sha256()
+    h.update(ca.__version__.encode())
+    h.update(_compiler_version(compiler).encode())
+    h.update(" ".join(flags).encode())
+    h.update(_cpu_model().encode())
+    for fn in functions:
+        h.update(fn.name().encode())
+        h.update(fn.serialize().encode())
+    return h.hexdigest()[:24]
+
+
+def compile_functions(
+    prefix: str,
+    functions: Sequence[ca.Function],
+    *,
+    enabled: bool = True,
+    flags: Sequence[str] = _DEFAULT_FLAGS,
+) -> dict[str, ca.Function]:
+    """Return ``{name: function}`` for ``functions``, compiled to C and loaded from a library.
+
+    ``prefix`` names the library file (``<prefix>_<key>.so``). Functions keep their names.
+    First use compiles (and counts in :data:`STATS.compiled`); later uses, in this process or
+    another, load the cached library (``STATS.loaded_from_cache``).
+    """
+    global _warned_no_compiler
+    names = [fn.name() for fn in functions]
+    if len(set(names)) != len(names):
+        raise ValueError(f"functions to compile need distinct names, got {names}")
+    compiler = find_compiler() if enabled else None
+    if compiler is None:
+        if enabled and not _warned_no_compiler:
+            warnings.warn(
+                "no C compiler found (set $CC or install gcc): the MPC uses uncompiled CasADi "
+                "functions, which are several times slower",
+                CodegenUnavailableWarning,
+                stacklevel=2,
+            )
+            _warned_no_compiler = True
+        STATS.uncompiled += 1
+        return dict(zip(names, functions, strict=True))
+
+    key = cache_key(functions, compiler, flags)
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    lib = directory / f"{prefix}_{key}.so"
+    if lib.is_file():
+        STATS.loaded_from_cache += 1
+    else:
+        _build(lib, functions, compiler, flags)
+        STATS.keys.append(key)
+    return {name: ca.external(name, str(lib)) for name in names}
+
+
+def _build(lib: Path, functions: Sequence[ca.Function], compiler: str, flags: Sequence[str]):
+    import time
+
+    with tempfile.TemporaryDirectory(dir=lib.parent, prefix=".build_") as tmp:
+        c_name = "gen.c"
+        cg = ca.CodeGenerator(c_name, {"with_header": False})
+        for fn in functions:
+            cg.add(fn)
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)  # CodeGenerator writes into the working directory
+            cg.generate()
+        finally:
+            os.chdir(cwd)
+        tmp_lib = Path(tmp) / lib.name
+        cmd = [compiler, "-shared", "-fPIC", *flags, str(Path(tmp) / c_name), "-o", str(tmp_lib)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        STATS.compile_time_s += time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise CodegenError(f"compiling {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
+        os.replace(tmp_lib, lib)
+    STATS.compiled += 1

@@ -1,0 +1,606 @@
+"""Real-time-iteration back-end: Gauss–Newton SQP on compiled stage functions.
+
+Each step linearizes the multiple-shooting problem of
+:class:`~groundstation.control.mpc.OcpDefinition` at the warm start (the shifted previous
+solution) and solves one QP (or ``rti_iterations``), in absolute variables
+``z = [u_0, x_1, u_1, …, x_N]`` (x_0 is the measurement, not a variable)::
+
+    min  Σ ‖x_k − x_r,k‖²_Q + ‖u_k − u_r,k‖²_R + ‖x_N − x_r,N‖²_P  (+ ½ Σ Δu_kᵀ ∇²(λᵀh) Δu_k)
+    s.t. x_{k+1} = A_k x_k + B_k u_k + F(x̄_k, ū_k) − A_k x̄_k − B_k ū_k
+         h_lb ≤ h(ū_k) + J_k (u_k − ū_k) ≤ h_ub,   u_lb ≤ u_k ≤ u_ub
+
+The cost is linear least squares, so its Gauss–Newton Hessian is exact and constant; the
+dynamics and any nonlinear input constraint are linearized, and a curved constraint adds its
+share of the Lagrangian Hessian with the multipliers of the previous QP (condensed path).
+A fixed point of these iterations satisfies the KKT conditions of eq. (4), so iterated to
+convergence this back-end reaches IPOPT's solution (``tests/test_rti.py``). With
+``rti_iterations = 1`` (the default) it is the real-time iteration: one QP per step. The
+returned ``x_traj`` is the QP's prediction with the linearized dynamics (it is also the next
+warm start); full steps by default, ``rti_step_damping`` < 1 for robust multi-iteration use.
+Before any QP starts the budget is checked (our own check, between QPs), so a multi-iteration
+step never starts a QP after its deadline.
+
+Speed: the stage function ``(x_next, A, B) = F_lin(x, u, p)`` is code-generated once,
+compiled with gcc and cached on disk (``groundstation.control.codegen``), and mapped over
+the horizon; θ and σ̂ are its inputs, so online learning and L1 never recompile.
+
+QP solvers (``qp_solver``), measured with ``bench/solver_fixed.py`` (full-state KNODE-32,
+N = 20, per step: daqp 1.6 ms, hpipm 2.3, osqp 3.0, qrqp 4.1):
+
+- ``daqp`` (default): the states are condensed out and the dense 80-variable QP goes to
+  the dual active-set solver daqp. Condensing runs in numpy for the 13-state model and as
+  compiled C for the 6-state one (``rti_condensing``), whichever measured faster.
+- ``hpipm``, ``osqp``, ``qrqp``: the sparse multiple-shooting QP, assembled by one CasADi
+  MX function; hpipm gets the OCP stage structure (``N``, ``nx``, ``nu``, ``ng``). CasADi's
+  hpipm pays a large per-iteration overhead here (about 0.1 ms), hence not the default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from groundstation.control.codegen import compile_functions
+from groundstation.control.mpc import BackendResult, OcpDefinition
+
+__all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options"]
+
+#: QP solvers that get the condensed (dense) problem; the others get the sparse one.
+CONDENSED_SOLVERS = ("daqp",)
+
+
+def qp_solver_options(name: str, n_stages: int, nx: int, nu: int, ng: int) -> dict[str, Any]:
+    """Options for each supported CasADi ``conic`` plugin (quiet, tuned for warm starts)."""
+    if name == "hpipm":
+        return {
+            "N": n_stages,
+            "nx": [0] + [nx] * n_stages,
+            "nu": [nu] * n_stages + [0],
+            "ng": [ng] * n_stages + [0],
+            "hpipm.iter_max": 50,
+            "hpipm.res_g_max": 1e-7,
+            "hpipm.res_b_max": 1e-7,
+            "hpipm.res_d_max": 1e-7,
+            "hpipm.res_m_max": 1e-7,
+            "hpipm.warm_start": 0,
+            "hpipm.mode": "balance",
+            "error_on_fail": False,
+        }
+    if name == "osqp":
+        return {
+            "osqp.verbose": False,
+            "osqp.eps_abs": 1e-8,
+            "osqp.eps_rel": 1e-8,
+            "osqp.max_iter": 20000,
+            "osqp.polish": True,
+            "warm_start_primal": True,
+            "error_on_fail": False,
+        }
+    if name == "qrqp":
+        return {"print_iter": False, "print_header": False, "error_on_fail": False}
+    if name == "daqp":
+        return {"error_on_fail": False}
+    raise ValueError(f"unknown QP solver '{name}'; choose hpipm, osqp, qrqp or daqp")
+
+
+class RtiBackend:
+    """Gauss–Newton RTI on compiled stage functions; see the module docstring."""
+
+    def __init__(self, ocp: OcpDefinition, config: Any) -> None:
+        self.ocp = ocp
+        self.iterations = int(config.rti_iterations)
+        self.step_tol = float(config.rti_step_tol)
+        self.damping = float(config.rti_step_damping)
+        n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
+
+        # --- stage linearization, compiled once and cached on disk ---------------------------
+        x = ca.SX.sym("x", nx)
+        u = ca.SX.sym("u", nu)
+        p = ca.SX.sym("p", ocp.n_params)
+        xn = ocp.dynamics(x, u, p)
+        lin = ca.Function(
+            f"{ocp.name}_lin",
+            [x, u, p],
+            # Dense outputs, so they can be written straight into numpy buffers.
+            [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, u))],
+            ["x", "u", "p"],
+            ["x_next", "A", "B"],
+        )
+        lin_map = lin.map(f"{ocp.name}_lin_map", "serial", n, [2], [])
+        hlin_map = None
+        if ocp.constraint is not None:
+            hu = ocp.constraint(u)
+            lam = ca.SX.sym("lam", ocp.nh)
+            # The constraint's share of the Lagrangian Hessian, ∇²(λᵀh): Gauss–Newton covers
+            # the cost only, and without this term SQP zig-zags along a curved constraint
+            # such as the acceleration ball ‖a‖² ≤ a_max².
+            hlin = ca.Function(
+                f"{ocp.name}_hlin",
+                [u, lam],
+                [
+                    hu,
+                    ca.densify(ca.jacobian(hu, u)),
+                    ca.densify(ca.hessian(ca.dot(lam, hu), u)[0]),
+                ],
+                ["u", "lam"],
+                ["h", "J", "H_lag"],
+            )
+            hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
+
+        def compile_all(functions: list[ca.Function]) -> dict[str, ca.Function]:
+            return compile_functions(
+                ocp.name, functions, enabled=bool(config.codegen), flags=tuple(config.codegen_flags)
+            )
+
+        if config.qp_solver in CONDENSED_SOLVERS:
+            mode = config.rti_condensing
+            if mode == "auto":  # measured: see _CondensedQp._numpy_condense
+                mode = "compiled" if nx <= 6 else "numpy"
+            self.qp = _CondensedQp(ocp, config.qp_solver, lin_map, hlin_map, compile_all, mode)
+        else:
+            self.qp = _SparseQp(ocp, config.qp_solver, lin_map, hlin_map, compile_all)
+        # A second QP solver for the same linearisation, tried when the first one fails.
+        backup = getattr(config, "qp_backup_solver", "none")
+        self.backup_qp = None
+        self.n_backup_used = 0
+        if backup != "none" and backup != config.qp_solver:
+            self.backup_qp = _SparseQp(ocp, backup, lin_map, hlin_map, compile_all)
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        x_ref: np.ndarray,
+        u_ref: np.ndarray,
+        params: np.ndarray,
+        x_guess: np.ndarray,
+        u_guess: np.ndarray,
+        deadline: float,
+        clock: Callable[[], float],
+    ) -> BackendResult:
+        Xb, Ub = x_guess.T.copy(), np.clip(u_guess, self.ocp.u_lb, self.ocp.u_ub).T
+        Xb[:, 0] = x0
+        Xr, Ur = x_ref.T, u_ref.T
+        done = 0
+        status = "completed"  # all configured iterations done (the normal RTI case)
+        for _ in range(self.iterations):
+            # Our own deadline check: never start another QP once the budget is spent.
+            if done and clock() >= deadline:
+                status = "deadline"
+                break
+            Xn, Un, ok, qp_status = self.qp.iterate(Xb, Ub, x0, Xr, Ur, params)
+            if not ok and self.backup_qp is not None:
+                Xn, Un, ok, backup_status = self.backup_qp.iterate(Xb, Ub, x0, Xr, Ur, params)
+                self.n_backup_used += 1
+                qp_status = f"{qp_status}; backup: {backup_status}"
+            done += 1
+            step = float(np.max(np.abs(Un - Ub)))
+            if self.damping < 1.0:
+                Xn = Xb + self.damping * (Xn - Xb)
+                Un = Ub + self.damping * (Un - Ub)
+            Xb, Ub = Xn, Un
+            if not ok:
+                return BackendResult(Xb.T, Ub.T, False, f"qp failed: {qp_status}", done)
+            if step <= self.step_tol:
+                status = "converged"
+                break
+        return BackendResult(Xb.T.copy(), Ub.T.copy(), True, status, done)
+
+
+class _SparseQp:
+    """The multiple-shooting QP, handed whole to a sparse solver (hpipm, osqp, qrqp).
+
+    Assembly is one MX function; the QP is called apart so its status can be read.
+    """
+
+    def __init__(self, ocp: OcpDefinition, solver: str, lin_map, hlin_map, compile_all) -> None:
+        n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+        compiled = compile_all([f for f in (lin_map, hlin_map) if f is not None])
+        lin_map = compiled[lin_map.name()]
+        hlin_map = None if hlin_map is None else compiled[hlin_map.name()]
+        self.stage_functions = compiled
+        # --- one QP iteration as an MX function ----------------------------------------------
+        # x_0 is the measurement, not a QP variable: z = [u_0, x_1, u_1, …, x_N] (nx_0 = 0 in
+        # HPIPM's terms; an IPM handles a fixed variable x_0 = x(k) poorly).
+        Xb = ca.MX.sym("Xb", nx, n + 1)
+        Ub = ca.MX.sym("Ub", nu, n)
+        x0 = ca.MX.sym("x0", nx)
+        Xr = ca.MX.sym("Xr", nx, n + 1)
+        Ur = ca.MX.sym("Ur", nu, n)
+        P = ca.MX.sym("P", ocp.n_params)
+        X_lin = ca.horzcat(x0, Xb[:, 1:n])  # stage 0 is linearized at the measured state
+        Fk, Ak, Bk = lin_map(X_lin, Ub, P)
+        if hlin_map is not None:
+            Hk, Jk, _ = hlin_map(Ub, ca.MX.zeros(nh, n))
+        eye = ca.MX.eye(nx)
+        stride = nx + nu
+        n_z = stride * n
+        rows, lba, uba = [], [], []
+        for k in range(n):
+            A = Ak[:, k * nx : (k + 1) * nx]
+            B = Bk[:, k * nu : (k + 1) * nu]
+            c = Fk[:, k] - ca.mtimes(B, Ub[:, k])
+            if k == 0:
+                start, blocks = 0, [-B, eye]
+            else:
+                c = c - ca.mtimes(A, X_lin[:, k])
+                start, blocks = k * stride - nx, [-A, -B, eye]
+            end = (k + 1) * stride
+            rows.append(_place(blocks, nx, start, end, n_z))
+            lba.append(c)
+            uba.append(c)
+            if hlin_map is not None:
+                J = Jk[:, k * nu : (k + 1) * nu]
+                shift = Hk[:, k] - ca.mtimes(J, Ub[:, k])
+                rows.append(_place([J], nh, k * stride, k * stride + nu, n_z))
+                lba.append(ocp.h_lb - shift)
+                uba.append(ocp.h_ub - shift)
+        A_qp = ca.vertcat(*rows)
+        weights = np.concatenate(
+            [ocp.r_diag, np.tile(np.r_[ocp.q_diag, ocp.r_diag], n - 1), ocp.p_diag]
+        )
+        H = ca.DM(ca.Sparsity.diag(n_z), 2.0 * weights)
+        g = -2.0 * weights * _stagewise(Xr, Ur, n)
+        inf_x = np.full(nx, np.inf)
+        lbz = np.concatenate([ocp.u_lb, *([-inf_x, ocp.u_lb] * (n - 1)), -inf_x])
+        ubz = np.concatenate([ocp.u_ub, *([inf_x, ocp.u_ub] * (n - 1)), inf_x])
+
+        opts = qp_solver_options(solver, n, nx, nu, nh)
+        self._qp = ca.conic(
+            f"{ocp.name}_qp", solver, {"h": H.sparsity(), "a": A_qp.sparsity()}, opts
+        )
+        self._assemble = ca.Function(
+            f"{ocp.name}_rti_assemble",
+            [Xb, Ub, x0, Xr, Ur, P],
+            [g, A_qp, ca.vertcat(*lba), ca.vertcat(*uba), _stagewise(Xb, Ub, n)],
+            ["Xb", "Ub", "x_init", "Xr", "Ur", "P"],
+            ["g", "a", "lba", "uba", "z0"],
+        )
+        self._H = H
+        self._lbz, self._ubz = ca.DM(lbz), ca.DM(ubz)
+        z = ca.MX.sym("z", n_z)
+        self._unstack = ca.Function(
+            f"{ocp.name}_rti_unstack", [z, x0], list(_unstack(z, x0, nx, nu, n))
+        )
+
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params):
+        g, a, lba, uba, z0 = self._assemble(Xb, Ub, x0, Xr, Ur, params)
+        sol = self._qp(h=self._H, g=g, a=a, lba=lba, uba=uba, lbx=self._lbz, ubx=self._ubz, x0=z0)
+        stats = self._qp.stats()
+        Xn, Un = self._unstack(sol["x"], x0)
+        return (
+            np.asarray(Xn),
+            np.asarray(Un),
+            bool(stats.get("success", True)),
+            str(stats.get("return_status", "")),
+        )
+
+
+class _CondensedQp:
+    """States eliminated (full condensing), then a dense QP in the N·nu inputs (daqp).
+
+    With ``X = Γ U + s`` from the linearized dynamics (``s`` the free response)::
+
+        H = 2 (Γᵀ W Γ + R̄),   g = 2 (Γᵀ W (s − X_r) − R̄ U_r)
+
+    Γ comes from a forward recursion and ``Γᵀ W Γ``, ``Γᵀ W e`` from a backward one
+    (``V_i = W_i Γ_i + A_iᵀ V_{i+1}``, ``H_j = B_jᵀ V_{j+1}``), O(N² nx² nu) in all. Linearization
+    and condensing are one CasADi function, compiled to C together with the stage Jacobians;
+    for N = 20, nx = 13, nu = 4 the dense QP has 80 variables. Inputs are scaled to O(1) by
+    their half range (moments are ~1e-3 N·m) so the QP is well conditioned. The compiled
+    functions and the QP are evaluated through CasADi function buffers, which read and write
+    numpy arrays in place. CasADi reports no solver status through a buffer, so success is
+    decided here by checking the QP's KKT conditions (:meth:`_kkt_ok`), independently of the
+    solver.
+    """
+
+    def __init__(
+        self,
+        ocp: OcpDefinition,
+        solver: str,
+        lin_map,
+        hlin_map,
+        compile_all,
+        mode: str = "compiled",
+    ) -> None:
+        n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+        self.mode = mode
+        self.ocp, self.n, self.nx, self.nu, self.nh = ocp, n, nx, nu, nh
+        half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
+        self.scale = np.tile(np.where(np.isfinite(half_range), half_range, 1.0), n)
+        if mode == "compiled":
+            condense, predict = _condensing_functions(ocp, lin_map, hlin_map, self.scale)
+            compiled = compile_all([condense, predict])
+            condense, predict = compiled[condense.name()], compiled[predict.name()]
+            a_sp = condense.sparsity_out(condense.index_out("a"))
+        else:
+            compiled = compile_all([f for f in (lin_map, hlin_map) if f is not None])
+            a_sp = ca.diagcat(*([ca.Sparsity.dense(nh, nu)] * n)) if nh else ca.Sparsity(0, n * nu)
+        self.stage_functions = compiled
+        nz = n * nu
+        self._qp = ca.conic(
+            f"{ocp.name}_qp_dense",
+            solver,
+            {"h": ca.Sparsity.dense(nz, nz), "a": a_sp},
+            qp_solver_options(solver, n, nx, nu, nh),
+        )
+        # Buffers. CasADi is column-major, so a (rows, cols) CasADi matrix is a C-order numpy
+        # array of shape (cols, rows).
+        self.X_lin, self.U_lin = np.zeros((n, nx)), np.zeros((n, nu))
+        self.params = np.zeros(ocp.n_params)
+        self.Xr, self.Ur = np.zeros((n + 1, nx)), np.zeros((n, nu))
+        self.H, self.g = np.zeros((nz, nz)), np.zeros(nz)
+        self.s = np.zeros(n * nx)
+        self.a_nz = np.zeros(a_sp.nnz())
+        self.lba, self.uba = np.zeros(n * nh), np.zeros(n * nh)
+        self.lbz = np.tile(ocp.u_lb, n) / self.scale
+        self.ubz = np.tile(ocp.u_ub, n) / self.scale
+        self.z0, self.z = np.zeros(nz), np.zeros(nz)
+        self.lam_a, self.lam_x, self.cost = np.zeros(n * nh), np.zeros(nz), np.zeros(1)
+        self.lam_h = np.zeros(n * nh)  # multipliers of h from the last good QP
+        self.X_pred = np.zeros((n, nx))
+        if mode == "compiled":
+            self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
+            inputs = {"Xl": self.X_lin, "Ul": self.U_lin, "P": self.params}
+            inputs |= {"Xr": self.Xr, "Ur": self.Ur, "lam": self.lam_h}
+            outputs = {"H": self.H, "g": self.g, "G": self.G, "s": self.s, "a": self.a_nz}
+            outputs |= {"lba": self.lba, "uba": self.uba}
+            self._condense = _bind(condense, inputs, outputs)
+            self._predict = _bind(
+                predict, {"z": self.z, "G": self.G, "s": self.s}, {"X": self.X_pred}
+            )
+        else:
+            self.F, self.A = np.zeros((n, nx)), np.zeros((n * nx, nx))
+            self.B = np.zeros((n * nu, nx))
+            self.G3 = np.zeros((n, nx, nz))
+            self._lin = _bind(
+                compiled[lin_map.name()],
+                {"x": self.X_lin, "u": self.U_lin, "p": self.params},
+                {"x_next": self.F, "A": self.A, "B": self.B},
+            )
+            if nh:
+                self.Hk, self.Jk = np.zeros((n, nh)), np.zeros((n * nu, nh))
+                self.H_lag = np.zeros((n * nu, nu))
+                self._hlin = _bind(
+                    compiled[hlin_map.name()],
+                    {"u": self.U_lin, "lam": self.lam_h},
+                    {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
+                )
+            self._condense = self._numpy_condense
+            self._predict = self._numpy_predict
+        qp_in = {"h": self.H, "g": self.g, "a": self.a_nz, "lba": self.lba, "uba": self.uba}
+        qp_in |= {"lbx": self.lbz, "ubx": self.ubz, "x0": self.z0}
+        qp_out = {"x": self.z, "cost": self.cost, "lam_a": self.lam_a, "lam_x": self.lam_x}
+        self._solve_qp = _bind(self._qp, qp_in, qp_out)
+
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params):
+        n = self.n
+        self.X_lin[0] = x0
+        self.X_lin[1:] = Xb[:, 1:n].T
+        self.U_lin[:] = Ub.T
+        self.params[:] = params
+        self.Xr[:] = Xr.T
+        self.Ur[:] = Ur.T
+        self._condense()
+        np.clip(self.U_lin.ravel() / self.scale, self.lbz, self.ubz, out=self.z0)
+        self.z[:] = np.nan
+        self._solve_qp()
+        ok, why = self._kkt_ok()
+        if ok and self.nh:
+            self.lam_h[:] = np.maximum(self.lam_a, 0.0)  # keep the Hessian term PSD
+        self._predict()
+        U = (self.z * self.scale).reshape(n, self.nu).T
+        return np.column_stack([x0, self.X_pred.T]), U, ok, why
+
+    def _numpy_condense(self) -> None:
+        """The same condensing as :func:`_condensing_functions`, in numpy.
+
+        Faster than the compiled version for the 13-state model: CasADi's generated matrix
+        products are generic sparse loops, while these per-stage products stay small enough
+        that OpenBLAS runs them on one thread (a threaded GEMM cost 10x more on the shared
+        2-core machine). Only the columns that can be non-zero are multiplied.
+        """
+        n, nx, nu, nh = self.n, self.nx, self.nu, self.nh
+        self._lin()
+        A3 = self.A.reshape(n, nx, nx).transpose(0, 2, 1)  # A3[k] = ∂x_{k+1}/∂x_k
+        B3 = self.B.reshape(n, nu, nx).transpose(0, 2, 1)
+        c = self.F - np.einsum("kij,kj->ki", B3, self.U_lin)
+        c[1:] -= np.einsum("kij,kj->ki", A3[1:], self.X_lin[1:])
+        G, s = self.G3, self.s.reshape(n, nx)
+        G[0, :, :nu] = B3[0]
+        s[0] = c[0]
+        for k in range(1, n):
+            m = k * nu
+            G[k, :, :m] = A3[k] @ G[k - 1, :, :m]
+            G[k, :, m : m + nu] = B3[k]
+            s[k] = A3[k] @ s[k - 1] + c[k]
+        w = np.vstack([np.tile(self.ocp.q_diag, (n - 1, 1)), self.ocp.p_diag])
+        e = s - self.Xr[1:]
+        # Backward: V_j = W_j Γ_j + A_jᵀ V_{j+1} (only its first j·nu columns are needed).
+        H = self.H
+        H[:] = 0.0
+        g = np.empty(n * nu)
+        V = w[n - 1][:, None] * G[n - 1]
+        v = w[n - 1] * e[n - 1]
+        for j in range(n - 1, -1, -1):
+            m = (j + 1) * nu
+            H[j * nu : m, :m] = B3[j].T @ V[:, :m]
+            g[j * nu : m] = B3[j].T @ v
+            if j >= 1:
+                V = w[j - 1][:, None] * G[j - 1, :, : j * nu] + A3[j].T @ V[:, : j * nu]
+                v = w[j - 1] * e[j - 1] + A3[j].T @ v
+        H[:] = np.tril(H) + np.tril(H, -1).T
+        if nh:
+            self._hlin()
+            for k in range(n):
+                # H is half the QP Hessian (doubled below); H_lag is the full ∇²(λᵀh).
+                H[k * nu : (k + 1) * nu, k * nu : (k + 1) * nu] += (
+                    0.5 * self.H_lag[k * nu : (k + 1) * nu]
+                )
+        r = np.tile(self.ocp.r_diag, n)
+        H[np.diag_indices_from(H)] += r
+        g -= r * self.Ur.ravel()
+        sig = self.scale
+        H *= 2.0 * sig[:, None] * sig[None, :]
+        self.g[:] = 2.0 * sig * g
+        if nh:
+            J3 = self.Jk.reshape(n, nu, nh)  # J3[k] = (∂h/∂u at stage k)ᵀ
+            shift = self.Hk - np.einsum("kji,kj->ki", J3, self.U_lin)
+            self.a_nz[:] = (J3 * sig.reshape(n, nu)[:, :, None]).ravel()
+            self.lba[:] = (self.ocp.h_lb[None, :] - shift).ravel()
+            self.uba[:] = (self.ocp.h_ub[None, :] - shift).ravel()
+
+    def _numpy_predict(self) -> None:
+        n, nu = self.n, self.nu
+        U = self.z * self.scale
+        s = self.s.reshape(n, self.nx)
+        for k in range(n):
+            m = (k + 1) * nu
+            self.X_pred[k] = self.G3[k, :, :m] @ U[:m] + s[k]
+
+    def _kkt_ok(self, tol: float = 1e-6) -> tuple[bool, str]:
+        """Stationarity ``H z + g + Aᵀλ_a + λ_x = 0`` and feasibility, relative to the data."""
+        z = self.z
+        if not np.all(np.isfinite(z)):
+            return False, "non-finite QP solution"
+        Hz = self.H @ z
+        grad = Hz + self.g + self.lam_x
+        viol = max(np.max(self.lbz - z), np.max(z - self.ubz), 0.0)
+        if self.nh:
+            n, nu, nh = self.n, self.nu, self.nh
+            J3 = self.a_nz.reshape(n, nu, nh)  # J3[k] = (scaled ∂h/∂u at stage k)ᵀ
+            az = np.einsum("kji,kj->ki", J3, z.reshape(n, nu)).ravel()
+            grad += np.einsum("kji,ki->kj", J3, self.lam_a.reshape(n, nh)).ravel()
+            finite = np.isfinite(self.lba)
+            viol = max(viol, np.max(np.where(finite, self.lba - az, 0.0)))
+            finite = np.isfinite(self.uba)
+            viol = max(viol, np.max(np.where(finite, az - self.uba, 0.0)))
+        scale = 1.0 + np.max(np.abs(self.g)) + np.max(np.abs(Hz))
+        stat = float(np.max(np.abs(grad))) / scale
+        if stat > tol or viol > tol * (1.0 + np.max(np.abs(z))):
+            return False, f"KKT check failed (stationarity {stat:.1e}, infeasibility {viol:.1e})"
+        return True, "ok"
+
+
+def _bind(fn: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
+    """A zero-argument evaluator of ``fn`` reading ``inputs`` and writing ``outputs`` in place."""
+    buf, evaluate = fn.buffer()
+    for name, arr in inputs.items():
+        i = fn.index_in(name)
+        if arr.size != fn.nnz_in(i):
+            raise ValueError(f"{fn.name()}: input {name} needs {fn.nnz_in(i)} numbers")
+        buf.set_arg(i, memoryview(arr))
+    for name, arr in outputs.items():
+        i = fn.index_out(name)
+        if arr.size != fn.nnz_out(i):
+            raise ValueError(f"{fn.name()}: output {name} needs {fn.nnz_out(i)} numbers")
+        buf.set_res(i, memoryview(arr))
+    # Keep the arrays alive as long as the evaluator.
+    evaluate.keep = (buf, inputs, outputs)
+    return evaluate
+
+
+def _condensing_functions(ocp: OcpDefinition, lin_map, hlin_map, scale: np.ndarray):
+    """``condense(Xl, Ul, P, Xr, Ur) -> (H, g, G, s, a, lba, uba)`` and
+    ``predict(z, G, s) -> X``, in scaled inputs ``z = U / scale`` (see :class:`_CondensedQp`)."""
+    n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+    nz = n * nu
+    Xl = ca.MX.sym("Xl", nx, n)
+    Ul = ca.MX.sym("Ul", nu, n)
+    P = ca.MX.sym("P", ocp.n_params)
+    Xr = ca.MX.sym("Xr", nx, n + 1)
+    Ur = ca.MX.sym("Ur", nu, n)
+    lam = ca.MX.sym("lam", nh, n)
+    F, A, B = lin_map(Xl, Ul, P)
+    As = [A[:, k * nx : (k + 1) * nx] for k in range(n)]
+    Bs = [B[:, k * nu : (k + 1) * nu] for k in range(n)]
+    W = [ca.DM(ca.Sparsity.diag(nx), ocp.q_diag)] * (n - 1) + [
+        ca.DM(ca.Sparsity.diag(nx), ocp.p_diag)
+    ]
+    # Forward: x_{k+1} = G[k] U + s[k]; G[k] has structural zeros right of stage k.
+    G, s = [], []
+    for k in range(n):
+        c = F[:, k] - ca.mtimes(Bs[k], Ul[:, k])
+        placed = _place([Bs[k]], nx, k * nu, (k + 1) * nu, nz)
+        if k == 0:
+            G.append(placed)
+            s.append(c)
+        else:
+            c = c - ca.mtimes(As[k], Xl[:, k])
+            G.append(ca.mtimes(As[k], G[-1]) + placed)
+            s.append(ca.mtimes(As[k], s[-1]) + c)
+    # Backward: V = Σ_{i>j} Φᵀ W Γ, v = Σ_{i>j} Φᵀ W e;  H_j = B_jᵀ V_{j+1}, g_j = B_jᵀ v_{j+1}.
+    V = ca.mtimes(W[n - 1], G[n - 1])
+    v = ca.mtimes(W[n - 1], s[n - 1] - Xr[:, n])
+    H_rows, g_rows = [None] * n, [None] * n
+    for j in range(n - 1, -1, -1):
+        H_rows[j] = ca.mtimes(Bs[j].T, V)
+        g_rows[j] = ca.mtimes(Bs[j].T, v)
+        if j >= 1:
+            V = ca.mtimes(W[j - 1], G[j - 1]) + ca.mtimes(As[j].T, V)
+            v = ca.mtimes(W[j - 1], s[j - 1] - Xr[:, j]) + ca.mtimes(As[j].T, v)
+    r = np.tile(ocp.r_diag, n)
+    Hc = ca.vertcat(*H_rows)
+    Hc = 0.5 * (Hc + Hc.T) + ca.DM(ca.Sparsity.diag(nz), r)
+    if nh:
+        Hk, Jk, Hlag = hlin_map(Ul, lam)
+        Hc = Hc + 0.5 * ca.diagcat(*[Hlag[:, k * nu : (k + 1) * nu] for k in range(n)])
+    gc = ca.vertcat(*g_rows) - r * ca.vec(Ur)
+    S = ca.DM(ca.Sparsity.diag(nz), scale)
+    H_out = ca.densify(2.0 * ca.mtimes(ca.mtimes(S, Hc), S))
+    g_out = 2.0 * scale * gc
+    outputs = [H_out, g_out, ca.vertcat(*G), ca.vertcat(*s)]
+    if nh:
+        blocks, lba, uba = [], [], []
+        for k in range(n):
+            J = Jk[:, k * nu : (k + 1) * nu]
+            shift = Hk[:, k] - ca.mtimes(J, Ul[:, k])
+            blocks.append(ca.mtimes(J, ca.diag(ca.DM(scale[k * nu : (k + 1) * nu]))))
+            lba.append(ocp.h_lb - shift)
+            uba.append(ocp.h_ub - shift)
+        outputs += [ca.diagcat(*blocks), ca.vertcat(*lba), ca.vertcat(*uba)]
+    else:
+        outputs += [ca.MX(0, nz), ca.MX(0, 1), ca.MX(0, 1)]
+    condense = ca.Function(
+        f"{ocp.name}_condense",
+        [Xl, Ul, P, Xr, Ur, lam],
+        outputs,
+        ["Xl", "Ul", "P", "Xr", "Ur", "lam"],
+        ["H", "g", "G", "s", "a", "lba", "uba"],
+    )
+    z = ca.MX.sym("z", nz)
+    Gs = ca.MX.sym("G", condense.sparsity_out(2))
+    ss = ca.MX.sym("s", n * nx)
+    X = ca.reshape(ca.mtimes(Gs, scale * z) + ss, nx, n)
+    predict = ca.Function(f"{ocp.name}_predict", [z, Gs, ss], [X], ["z", "G", "s"], ["X"])
+    return condense, predict
+
+
+def _place(blocks, n_rows: int, start: int, end: int, n_cols: int):
+    """A block row: zeros, ``blocks`` side by side over columns [start, end), zeros."""
+    parts = [ca.MX(n_rows, start)] if start else []
+    parts += blocks
+    if n_cols > end:
+        parts.append(ca.MX(n_rows, n_cols - end))
+    return ca.horzcat(*parts)
+
+
+def _stagewise(X, U, n: int):
+    """``[u_0, x_1, u_1, …, x_N]`` from the columns of X (nx, N+1) and U (nu, N)."""
+    parts = [U[:, 0]]
+    for k in range(1, n):
+        parts += [X[:, k], U[:, k]]
+    parts.append(X[:, n])
+    return ca.vertcat(*parts)
+
+
+def _unstack(z, x0, nx: int, nu: int, n: int):
+    stride = nx + nu
+    xs, us = [x0], [z[0:nu]]
+    for k in range(1, n + 1):
+        xs.append(z[k * stride - nx : k * stride])
+        if k < n:
+            us.append(z[k * stride : k * stride + nu])
+    return ca.horzcat(*xs), ca.horzcat(*us)

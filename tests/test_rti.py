@@ -1,0 +1,200 @@
+"""RTI back-end: agreement with IPOPT, closed-loop tracking, compiled-code cache."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from firmware_sim.physics.integrators import rk4_step
+from firmware_sim.state import hover_state
+from groundstation.control import codegen
+from groundstation.control.mpc import FullStateMpc, MpcConfig
+from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
+from groundstation.models.nominal import NominalParams, quadrotor_xdot
+from groundstation.reference import Circle, reference_horizon
+
+NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
+TRUE = NominalParams(mass_kg=0.04, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
+HOVER_N = NOMINAL.mass_kg * NOMINAL.gravity_mps2
+
+
+@pytest.fixture(autouse=True)
+def tmp_cache(tmp_path, monkeypatch):
+    """Compiled artefacts of these tests go to a temporary cache."""
+    monkeypatch.setenv(codegen.CACHE_ENV_VAR, str(tmp_path / "codegen"))
+    return tmp_path / "codegen"
+
+
+def random_theta(layout: KnodeLayout, seed: int = 0) -> np.ndarray:
+    """A random network shaped like a trained residual: accelerations only, of the size of
+    the paper's mass mismatch (about 1 m/s² on v̇, 10 rad/s² on ω̇), nothing on ṗ and q̇."""
+    rng = np.random.default_rng(seed)
+    blocks = unpack_theta(layout, rng.normal(0.0, 0.5, layout.n_params))
+    blocks["in_mean"][:] = 0.0
+    blocks["in_std"][:] = np.abs(blocks["in_std"]) + 0.5
+    scale = np.zeros(13)
+    scale[3:6] = 1.0
+    scale[10:13] = 10.0
+    blocks["out_scale"][:] = scale
+    return pack_theta(layout, blocks)
+
+
+def cfg(backend: str, **kw) -> MpcConfig:
+    base = dict(horizon_steps=8, backend=backend, budget_s=30.0)
+    base.update(kw)
+    return MpcConfig(**base)
+
+
+def fixed_problems():
+    """Three fixed problems: a step, a tilted spinning start, a climb that saturates thrust."""
+    n = 8
+    out = []
+    x_ref = np.tile(hover_state((0.4, -0.2, 1.1)), (n + 1, 1))
+    u_ref = np.tile([HOVER_N, 0.0, 0.0, 0.0], (n, 1))
+    out.append((hover_state((0.0, 0.0, 1.0)), x_ref, u_ref))
+    x0 = hover_state((0.1, 0.1, 1.0), yaw_rad=0.5)
+    x0[6:10] = [0.98, 0.12, -0.1, 0.1]
+    x0[6:10] /= np.linalg.norm(x0[6:10])
+    x0[3:6] = [0.5, -0.3, 0.2]
+    x0[10:13] = [1.0, -2.0, 0.5]
+    out.append((x0, x_ref, u_ref))
+    x_ref2 = np.tile(hover_state((0.0, 0.0, 2.0)), (n + 1, 1))
+    out.append((hover_state((0.0, 0.0, 1.0)), x_ref2, u_ref))
+    return out
+
+
+# --- converged RTI equals IPOPT ---------------------------------------------------------------
+@pytest.mark.parametrize("qp_solver", ["daqp/numpy", "daqp/compiled", "hpipm"])
+@pytest.mark.parametrize("model", ["nominal", "knode_l1"])
+def test_rti_iterated_to_convergence_matches_ipopt(qp_solver, model):
+    """A fixed point of Gauss–Newton SQP is a KKT point of eq. (4): the converged first input
+    must equal IPOPT's to 1e-5 of the input range (tolerance of the two solvers' stopping)."""
+    layout = KnodeLayout(hidden=4) if model == "knode_l1" else None
+    kw = {}
+    if layout is not None:
+        kw = dict(theta=random_theta(layout), d_hat=np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+    with_l1 = layout is not None
+    ipopt = FullStateMpc(cfg("ipopt"), NOMINAL, layout, with_l1)
+    solver, _, condensing = qp_solver.partition("/")
+    rti = FullStateMpc(
+        cfg(
+            "rti",
+            qp_solver=solver,
+            rti_condensing=condensing or "auto",
+            rti_iterations=150,
+            rti_step_tol=1e-11,
+            rti_step_damping=0.5,
+        ),
+        NOMINAL,
+        layout,
+        with_l1,
+    )
+    u_range = np.array([0.575, 6e-3, 6e-3, 1.5e-3])
+    for x0, x_ref, u_ref in fixed_problems():
+        ipopt.reset()
+        rti.reset()
+        a = ipopt.solve(x0, x_ref, u_ref, **kw)
+        b = rti.solve(x0, x_ref, u_ref, **kw)
+        assert a.success and b.success, (a.status, b.status)
+        assert b.status == "converged" and b.iterations > 1
+        np.testing.assert_allclose(b.u0 / u_range, a.u0 / u_range, atol=1e-5)
+        np.testing.assert_allclose(b.x_traj[:, :3], a.x_traj[:, :3], atol=1e-5)
+
+
+@pytest.mark.parametrize("hidden", [0, 4])
+def test_one_rti_iteration_per_step_tracks_like_ipopt_on_a_circle(hidden):
+    """Closed loop on a 1 m circle at 1 m/s, true mass 0.04 kg vs nominal 0.03 kg (the
+    paper's mismatch): nominal model (2 s, N = 20) or KNODE (1.5 s, N = 12, to keep IPOPT
+    short). The RTI's position RMSE is within 3 % of IPOPT's."""
+    layout = KnodeLayout(hidden=hidden) if hidden else None
+    kw = {"theta": random_theta(layout)} if layout else {}
+    traj = Circle(radius_m=1.0, speed_mps=1.0, height_m=1.0, ramp_s=0.5)
+    J = np.diag(NOMINAL.inertia_diag_kgm2)
+    n, steps = (20, 40) if layout is None else (12, 30)  # IPOPT is slow with the network
+    rmse = {}
+    for backend in ("ipopt", "rti"):
+        mpc = FullStateMpc(cfg(backend, horizon_steps=n), NOMINAL, layout)
+        x = reference_horizon(traj, 0.0, 0.05, n, NOMINAL.mass_kg, J)[0][0].copy()
+        errs = []
+        for k in range(steps):
+            x_ref, u_ref = reference_horizon(traj, k * 0.05, 0.05, n, NOMINAL.mass_kg, J)
+            sol = mpc.solve(x, x_ref, u_ref, **kw)
+            assert sol.fallback == "none"
+            for _ in range(25):
+                x = rk4_step(lambda t, y, u=sol.u0: quadrotor_xdot(y, u, TRUE), 0.0, x, 0.002)
+            p_ref = reference_horizon(traj, (k + 1) * 0.05, 0.05, 1, NOMINAL.mass_kg, J)[0][0]
+            errs.append(np.sum((x[:3] - p_ref[:3]) ** 2))
+        rmse[backend] = float(np.sqrt(np.mean(errs)))
+    assert rmse["ipopt"] > 0.01  # the mass mismatch makes a visible error to compare
+    assert rmse["rti"] <= 1.03 * rmse["ipopt"], rmse
+
+
+# --- compiled-code cache -----------------------------------------------------------------------
+def test_cache_is_reused_and_theta_is_a_parameter(tmp_cache):
+    layout = KnodeLayout(hidden=3)
+    c = cfg("rti")
+    before = codegen.STATS.compiled
+    first = FullStateMpc(c, NOMINAL, layout)
+    assert codegen.STATS.compiled == before + 1
+    libs = sorted(tmp_cache.glob("*.so"))
+    assert len(libs) == 1
+    mtime = libs[0].stat().st_mtime_ns
+    loaded = codegen.STATS.loaded_from_cache
+    second = FullStateMpc(c, NOMINAL, layout)
+    assert codegen.STATS.compiled == before + 1, "second construction recompiled"
+    assert codegen.STATS.loaded_from_cache > loaded  # the RTI and its backup QP both load it
+    assert libs[0].stat().st_mtime_ns == mtime
+    # New weights are a parameter: a different answer, still nothing compiled.
+    x_ref = np.tile(hover_state((0.3, 0.0, 1.0)), (9, 1))
+    u_ref = np.tile([HOVER_N, 0, 0, 0], (8, 1))
+    a = first.solve(hover_state((0, 0, 1.0)), x_ref, u_ref, theta=random_theta(layout, 1))
+    b = second.solve(hover_state((0, 0, 1.0)), x_ref, u_ref, theta=random_theta(layout, 2))
+    assert not np.allclose(a.u0, b.u0)
+    assert codegen.STATS.compiled == before + 1
+
+
+def test_cache_is_invalidated_when_the_network_layout_changes(tmp_cache):
+    before = codegen.STATS.compiled
+    FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=1))
+    FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=2))
+    assert codegen.STATS.compiled == before + 2
+    assert len(list(tmp_cache.glob("*.so"))) == 2
+    # The nominal mass is baked into the code: changing it must not reuse the library.
+    other = NominalParams(mass_kg=0.031, inertia_diag_kgm2=NOMINAL.inertia_diag_kgm2)
+    FullStateMpc(cfg("rti"), other, KnodeLayout(hidden=1))
+    assert codegen.STATS.compiled == before + 3
+
+
+def test_without_a_compiler_the_uncompiled_path_gives_the_same_answer(monkeypatch):
+    x0, x_ref, u_ref = fixed_problems()[0]
+    compiled = FullStateMpc(cfg("rti"), NOMINAL).solve(x0, x_ref, u_ref)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    monkeypatch.setattr(codegen, "_warned_no_compiler", False)
+    before = codegen.STATS.compiled
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mpc = FullStateMpc(cfg("rti"), NOMINAL)
+    assert any(issubclass(w.category, codegen.CodegenUnavailableWarning) for w in caught)
+    assert "no C compiler" in str(caught[0].message)
+    assert codegen.STATS.compiled == before
+    plain = mpc.solve(x0, x_ref, u_ref)
+    np.testing.assert_allclose(plain.u_traj, compiled.u_traj, rtol=1e-9, atol=1e-12)
+
+
+def test_a_failing_compiler_is_a_clear_error(monkeypatch, tmp_path):
+    fake = tmp_path / "fakecc"
+    fake.write_text("#!/bin/sh\necho 'fakecc: broken' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: str(fake))
+    with pytest.raises(codegen.CodegenError, match="fakecc: broken"):
+        FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=1))
+
+
+def test_default_cache_dir_is_in_the_repo(monkeypatch):
+    monkeypatch.delenv(codegen.CACHE_ENV_VAR, raising=False)
+    d = codegen.cache_dir()
+    assert d.parts[-2:] == (".cache", "codegen")
+    assert os.path.isdir(d.parents[1] / "groundstation")
