@@ -1,40 +1,255 @@
-"""``groundstation`` command line (the controllers' example replaces this plant demo soon)."""
+"""``groundstation``: fly, train, study and benchmark L1-KNODE-MPC.
+
+Subcommands (kept stable for scripts): ``demo``, ``sim``, ``train``, ``study``, ``bench``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
+from pathlib import Path
+
+from firmware_sim.config import ConfigError
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="groundstation", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser(
+        "demo", help="one short flight per controller on Case 2, with an RMSE table"
+    )
+    demo.add_argument("--duration", type=_positive_float, default=8.0, help="seconds per flight")
+    demo.add_argument("--scenario", default="case2")
+    demo.add_argument("--trajectory", default="circle_3m_1mps")
+    demo.add_argument("--knode", default=None, help="KNODE model file (default: the shipped one)")
+    demo.set_defaults(func=_cmd_demo)
+
+    sim = sub.add_parser("sim", help="one in-process flight of one controller")
+    sim.add_argument("--controller", default="l1_knode_mpc_int")
+    sim.add_argument("--scenario", default="case2")
+    sim.add_argument("--trajectory", default="circle_3m_1mps")
+    sim.add_argument("--vehicle", default="crazyflie_sim")
+    sim.add_argument("--duration", type=_positive_float, default=15.0)
+    sim.add_argument("--knode", default=None)
+    sim.add_argument("--json", default=None, help="write the metrics to this JSON file")
+    sim.set_defaults(func=_cmd_sim)
+
+    train = sub.add_parser("train", help="train a KNODE model")
+    src = train.add_mutually_exclusive_group(required=True)
+    src.add_argument(
+        "--sim", action="store_true", help="the simulation study's model (3 m circle data)"
+    )
+    train.add_argument("--out", required=True, help="where to write the model")
+    train.set_defaults(func=_cmd_train)
+
+    study = sub.add_parser("study", help="the paper's experiments")
+    study_sub = study.add_subparsers(dest="study", required=True)
+    est = study_sub.add_parser("estimation", help="uncertainty estimation test (Fig. 2)")
+    est.add_argument("--out", required=True)
+    est.add_argument("--knode", default=None)
+    est.add_argument("--duration", type=_positive_float, default=15.0)
+    est.set_defaults(func=_cmd_study_estimation)
+
+    simst = study_sub.add_parser("sim", help="the simulation study (Fig. 3)")
+    simst.add_argument("--config", default="sim_fig3", help="study config (configs/study)")
+    simst.add_argument("--out", required=True)
+    simst.add_argument("--jobs", type=int, default=None, help="parallel flights (default: cores)")
+    simst.add_argument("--executor", choices=["local", "ray"], default="local")
+    simst.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    simst.add_argument("--quick", action="store_true", help="the representative subset for CI")
+    simst.add_argument("--knode", default=None, help="KNODE model (default: the shipped one)")
+    simst.set_defaults(func=_cmd_study_sim)
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    plant = bench_sub.add_parser("plant", help="plant steps per second")
+    plant.add_argument("--json", default=None)
+    plant.set_defaults(func=_cmd_bench_plant)
+    solver = bench_sub.add_parser(
+        "solver", help="closed-loop solve times per model and MPC back-end (IPOPT vs RTI)"
+    )
+    solver.add_argument("--json", default=None)
+    solver.add_argument("--duration", type=_positive_float, default=15.0)
+    solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
+    solver.set_defaults(func=_cmd_bench_solver)
+    return parser
+
+
+def _load_knode(path: str | None):
+    from groundstation.experiments.knode_sim import load_sim_knode
+
+    return load_sim_knode(path)
+
+
+def _fly(
+    controller: str, scenario: str, trajectory: str, duration: float, knode, vehicle="crazyflie_sim"
+):
+    from firmware_sim.params import load_vehicle
+    from firmware_sim.scenario import load_scenario
+    from groundstation.control.controllers import build_controller
+    from groundstation.experiments.closed_loop import run_flight
+    from groundstation.reference import load_trajectory
+
+    ctrl = build_controller(controller, knode)
+    try:
+        return run_flight(
+            ctrl,
+            load_vehicle(vehicle),
+            load_scenario(scenario),
+            load_trajectory(trajectory),
+            duration,
+        )
+    finally:
+        ctrl.close()
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    """Open-loop flatness feed-forward on the true plant: a 1 s check of plant and reference."""
     import numpy as np
 
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.plant import Plant
-    from groundstation.reference import flat_to_state, load_trajectory
+    from groundstation.control.controllers import controller_names, load_controller_config
 
-    vehicle = load_vehicle("crazyflie_sim")
-    traj = load_trajectory("circle_3m_1mps")
-    plant = Plant(vehicle, None)
-    x0, _ = flat_to_state(traj.flat(0.0), vehicle.mass_kg, vehicle.inertia)
-    plant.reset(x0)
-    worst = 0.0
-    for _ in range(500):
-        # Mid-step sampling of the feed-forward holds the reference to micrometres.
-        _, u = flat_to_state(traj.flat(plant.t_s + 0.001), vehicle.mass_kg, vehicle.inertia)
-        plant.step(u)
-        worst = max(worst, float(np.linalg.norm(plant.x[:3] - traj.flat(plant.t_s).position_m)))
-    print(f"plant demo: 1 s of open-loop flatness feed-forward on {traj}, max error {worst:.2e} m")
+    knode = _load_knode(args.knode)
+    print(
+        f"L1-KNODE-MPC closed-loop example: {args.trajectory}, scenario {args.scenario}, "
+        f"{args.duration:g} s per flight, true mass 0.04 kg, nominal 0.03 kg"
+    )
+    print(f"{'controller':<22} {'RMSE [m]':>9} {'xy [m]':>8} {'z [m]':>8} {'solve med [ms]':>15}")
+    for name in controller_names():
+        label = load_controller_config(name).label
+        t0 = time.perf_counter()
+        r = _fly(name, args.scenario, args.trajectory, args.duration, knode)
+        m = r.metrics
+        flag = "  DIVERGED" if r.diverged else ""
+        print(
+            f"{label:<22} {m.rmse_m:>9.3f} {m.rmse_horizontal_m:>8.3f} {m.rmse_vertical_m:>8.3f} "
+            f"{1e3 * float(np.median(r.solve_time_s)):>15.2f}{flag}"
+            f"   ({time.perf_counter() - t0:.1f} s wall)"
+        )
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    knode = _load_knode(args.knode)
+    r = _fly(args.controller, args.scenario, args.trajectory, args.duration, knode, args.vehicle)
+    import dataclasses
+
+    import numpy as np
+
+    report = {
+        "controller": args.controller,
+        "scenario": args.scenario,
+        "trajectory": args.trajectory,
+        "duration_s": args.duration,
+        "diverged": r.diverged,
+        "fallbacks": r.fallbacks,
+        "solve_time_median_ms": 1e3 * float(np.median(r.solve_time_s)),
+        **dataclasses.asdict(r.metrics),
+    }
+    print(json.dumps(report, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    return 1 if r.diverged else 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from groundstation.experiments.knode_sim import train_sim_knode
+    from groundstation.models.knode import hover_thrust_N
+
+    model, report = train_sim_knode(args.out)
+    print(report.table())
+    eta = hover_thrust_N(model, (0.0, 0.0, 1.0))
+    print(f"hover thrust of the learned model at (0, 0, 1): {eta:.4f} N (0.04 kg x g = 0.3924 N)")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_study_estimation(args: argparse.Namespace) -> int:
+    from groundstation.experiments.estimation import run_estimation_study
+
+    summary = run_estimation_study(args.out, _load_knode(args.knode), duration_s=args.duration)
+    for name, case in summary["cases"].items():
+        for est in case["estimators"].values():
+            print(
+                f"{name:<12} {est['label']:<20} "
+                f"normalised RMSE {100 * est['normalised_rmse']:5.1f} %"
+                f" (in {est['raw_unit']}: {100 * est['normalised_rmse_raw_units']:.1f} %)"
+            )
+    print(f"wrote {Path(args.out) / 'estimation.png'} and estimation.json")
+    return 0
+
+
+def _cmd_study_sim(args: argparse.Namespace) -> int:
+    from groundstation.experiments.study import run_sim_study
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
+    t0 = time.perf_counter()
+    summary = run_sim_study(
+        args.out,
+        config=args.config,
+        quick=args.quick,
+        jobs=args.jobs,
+        executor=args.executor,
+        address=args.address,
+        knode_path=args.knode,
+    )
+    print(json.dumps(summary["mean_rmse"], indent=2))
+    print(f"{summary['flights']} flights, {time.perf_counter() - t0:.0f} s; wrote {args.out}")
+    return 0
+
+
+def _cmd_bench_plant(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from bench.plant import run
+
+    result = run(args.json)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def _cmd_bench_solver(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from bench.solver import BACKENDS, run
+
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    unknown = [b for b in backends if b not in BACKENDS]
+    if unknown or not backends:
+        raise ConfigError(
+            f"--backends: unknown back-end(s) {unknown}; choose from {list(BACKENDS)}"
+        )
+    rows = run(args.json, duration_s=args.duration, backends=backends)
+    print(f"{'model':<12} {'backend':<7} {'median':>8} {'p99':>8} {'max':>8} {'RMSE':>7} {'fb':>4}")
+    for r in rows:
+        print(
+            f"{r['model']:<12} {r['backend']:<7} {r['median_ms']:>7.2f}m {r['p99_ms']:>7.2f}m "
+            f"{r['max_ms']:>7.2f}m {r['rmse_m']:>7.3f} {r['fallbacks']:>4}"
+        )
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="groundstation")
-    sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("demo", help="plant demo").set_defaults(func=_cmd_demo)
-    args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"groundstation: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("groundstation: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""The paper's experiments: closed-loop flights, the estimation test, studies and plots."""
