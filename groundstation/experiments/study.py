@@ -1,0 +1,450 @@
+"""The paper's simulation study (Fig. 3): a grid of in-process flights, resumable, in parallel.
+
+One flight is the unit of work. Each finished flight is appended to ``flights.csv`` at once
+(flushed and fsynced), keyed by a hash of everything that determines it, so a rerun skips the
+flights already there and an interrupted run loses only the flights in progress. Executors: a
+local process pool (default) or Ray (``pip install '.[cluster]'``); both run the same
+:func:`run_flight_spec`, so they give the same rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import subprocess
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import Field
+from pydantic.dataclasses import dataclass as config_dataclass
+
+from firmware_sim.config import CONFIG_DIR, STRICT, ConfigError, find_config, load_toml
+
+__all__ = [
+    "CSV_COLUMNS",
+    "FlightSpec",
+    "SimStudyConfig",
+    "flight_specs",
+    "load_study_config",
+    "run_flight_spec",
+    "run_sim_study",
+    "summarise",
+]
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+@config_dataclass(config=STRICT)
+class StudyGrid:
+    """The axes of the grid; every combination is flown."""
+
+    cases: tuple[str, ...]
+    """Scenario names (``configs/scenarios``)."""
+    shapes: tuple[str, ...]
+    """Trajectory shapes (``circle``, ``lemniscate``)."""
+    radii_m: tuple[PositiveFloat, ...]
+    speeds_mps: tuple[PositiveFloat, ...]
+    controllers: tuple[str, ...]
+    """Controller names (``configs/controllers``)."""
+
+
+@config_dataclass(config=STRICT)
+class SimStudyConfig:
+    name: str
+    vehicle: str
+    duration_s: PositiveFloat
+    height_m: float
+    ramp_s: PositiveFloat
+    """Speed ramp at the start of each reference, s (see groundstation.reference)."""
+    seeded_runs: Annotated[int, Field(ge=1)]
+    """How many seeded runs to average for the controllers in ``seeded_controllers``."""
+    seeded_controllers: tuple[str, ...]
+    grid: StudyGrid
+    quick: StudyGrid
+    """A representative subset for CI (``--quick``)."""
+    quick_duration_s: PositiveFloat
+    quick_seeded_runs: Annotated[int, Field(ge=1)] = 1
+
+
+def load_study_config(name_or_path: str | Path) -> SimStudyConfig:
+    return load_toml(find_config(name_or_path, "study"), SimStudyConfig)
+
+
+@dataclass(frozen=True)
+class FlightSpec:
+    """Everything that identifies one flight of the study."""
+
+    case: str
+    shape: str
+    radius_m: float
+    speed_mps: float
+    controller: str
+    seed: int
+    duration_s: float
+    vehicle: str
+    height_m: float
+    ramp_s: float
+    knode_path: str
+
+
+CSV_COLUMNS = [
+    "key",
+    "case",
+    "shape",
+    "radius_m",
+    "speed_mps",
+    "controller",
+    "seed",
+    "rmse_m",
+    "rmse_x_m",
+    "rmse_y_m",
+    "rmse_z_m",
+    "rmse_horizontal_m",
+    "rmse_vertical_m",
+    "solve_median_ms",
+    "solve_p99_ms",
+    "fallbacks",
+    "diverged",
+    "duration_s",
+    "config_hash",
+    "git_commit",
+    "wall_s",
+]
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _config_files(spec: FlightSpec) -> list[Path]:
+    """The config files a flight depends on (their contents enter its key)."""
+    from groundstation.control.controllers import load_controller_config
+
+    ctrl_path = find_config(spec.controller, "controllers")
+    ctrl = load_controller_config(ctrl_path)
+    files = [
+        ctrl_path,
+        find_config(ctrl.mpc, "mpc"),
+        find_config(ctrl.nominal, "nominal"),
+        find_config(spec.case, "scenarios"),
+        find_config(spec.vehicle, "vehicles"),
+    ]
+    if ctrl.l1 != "none":
+        files.append(find_config(ctrl.l1_config, "l1"))
+    if ctrl.model == "online":
+        files.append(find_config(ctrl.online, "learning"))
+    return files
+
+
+def flight_key(spec: FlightSpec) -> str:
+    """Hash of the flight's spec and of every config and model file it depends on."""
+    h = hashlib.sha256(json.dumps(asdict(spec), sort_keys=True).encode())
+    for path in _config_files(spec):
+        h.update(_file_digest(path).encode())
+    h.update(_file_digest(Path(spec.knode_path)).encode())
+    return h.hexdigest()[:20]
+
+
+def flight_specs(cfg: SimStudyConfig, *, quick: bool, knode_path: str) -> list[FlightSpec]:
+    grid = cfg.quick if quick else cfg.grid
+    duration = cfg.quick_duration_s if quick else cfg.duration_s
+    runs = cfg.quick_seeded_runs if quick else cfg.seeded_runs
+    specs = []
+    for case in grid.cases:
+        for shape in grid.shapes:
+            for radius in grid.radii_m:
+                for speed in grid.speeds_mps:
+                    for ctrl in grid.controllers:
+                        seeds = range(runs) if ctrl in cfg.seeded_controllers else range(1)
+                        for seed in seeds:
+                            specs.append(
+                                FlightSpec(
+                                    case=case,
+                                    shape=shape,
+                                    radius_m=float(radius),
+                                    speed_mps=float(speed),
+                                    controller=ctrl,
+                                    seed=seed,
+                                    duration_s=float(duration),
+                                    vehicle=cfg.vehicle,
+                                    height_m=float(cfg.height_m),
+                                    ramp_s=float(cfg.ramp_s),
+                                    knode_path=knode_path,
+                                )
+                            )
+    return specs
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"],
+            cwd=CONFIG_DIR.parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+_KNODE_CACHE: dict[str, object] = {}
+
+
+def run_flight_spec(spec: FlightSpec, key: str, commit: str) -> dict:
+    """Fly one spec and return its CSV row. Top-level, so process pools and Ray can call it."""
+    import time
+
+    import torch
+
+    from firmware_sim.params import load_vehicle
+    from firmware_sim.scenario import load_scenario
+    from groundstation.control.controllers import build_controller
+    from groundstation.experiments.closed_loop import run_flight
+    from groundstation.experiments.knode_sim import load_sim_knode
+    from groundstation.reference import TrajectoryConfig, make_trajectory
+
+    torch.set_num_threads(1)  # one flight per core
+    t0 = time.perf_counter()
+    if spec.knode_path not in _KNODE_CACHE:
+        _KNODE_CACHE[spec.knode_path] = load_sim_knode(spec.knode_path)
+    knode = _KNODE_CACHE[spec.knode_path]
+    torch.manual_seed(spec.seed)
+    trajectory = make_trajectory(
+        TrajectoryConfig(
+            shape=spec.shape,
+            radius_m=spec.radius_m,
+            speed_mps=spec.speed_mps,
+            height_m=spec.height_m,
+            ramp_s=spec.ramp_s,
+        )
+    )
+    ctrl = build_controller(spec.controller, knode, seed=spec.seed)
+    try:
+        r = run_flight(
+            ctrl,
+            load_vehicle(spec.vehicle),
+            load_scenario(spec.case),
+            trajectory,
+            spec.duration_s,
+        )
+    finally:
+        ctrl.close()
+    m = r.metrics
+    return {
+        "key": key,
+        "case": spec.case,
+        "shape": spec.shape,
+        "radius_m": spec.radius_m,
+        "speed_mps": spec.speed_mps,
+        "controller": spec.controller,
+        "seed": spec.seed,
+        "rmse_m": m.rmse_m,
+        "rmse_x_m": m.rmse_x_m,
+        "rmse_y_m": m.rmse_y_m,
+        "rmse_z_m": m.rmse_z_m,
+        "rmse_horizontal_m": m.rmse_horizontal_m,
+        "rmse_vertical_m": m.rmse_vertical_m,
+        "solve_median_ms": 1e3 * float(np.median(r.solve_time_s)),
+        "solve_p99_ms": 1e3 * float(np.percentile(r.solve_time_s, 99)),
+        "fallbacks": r.fallbacks,
+        "diverged": r.diverged,
+        "duration_s": spec.duration_s,
+        "config_hash": key,
+        "git_commit": commit,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def read_rows(csv_path: Path) -> list[dict]:
+    """Rows of a (possibly interrupted) flights.csv; a torn last line is ignored."""
+    if not csv_path.exists():
+        return []
+    rows = []
+    with csv_path.open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            if None in row or any(row.get(c) in (None, "") for c in CSV_COLUMNS):
+                continue  # a line cut by an interrupted write
+            rows.append(row)
+    return rows
+
+
+def _local_executor(specs, keys, commit, jobs) -> Iterator[dict]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: a clean interpreter per worker (fork after torch/casadi threads is unsafe).
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = [
+            pool.submit(run_flight_spec, s, k, commit) for s, k in zip(specs, keys, strict=True)
+        ]
+        for fut in as_completed(futures):
+            yield fut.result()
+
+
+def _ray_executor(specs, keys, commit, address) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(
+            "--executor ray needs Ray: pip install '.[cluster]' (or use --executor local)"
+        ) from None
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(run_flight_spec)
+    pending = [remote.remote(s, k, commit) for s, k in zip(specs, keys, strict=True)]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+def run_sim_study(
+    out_dir: str | Path,
+    *,
+    config: str | Path = "sim_fig3",
+    quick: bool = False,
+    jobs: int | None = None,
+    executor: str = "local",
+    address: str | None = None,
+    knode_path: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) the study; write flights.csv, summary.json and the plots."""
+    from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL
+
+    cfg = load_study_config(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    knode = str(Path(knode_path).resolve() if knode_path else SHIPPED_SIM_MODEL)
+    if not Path(knode).is_file():
+        raise ConfigError(f"{knode}: no such KNODE model file")
+    specs = flight_specs(cfg, quick=quick, knode_path=knode)
+    keys = [flight_key(s) for s in specs]
+    csv_path = out / "flights.csv"
+    done = {r["key"] for r in read_rows(csv_path)}
+    todo = [(s, k) for s, k in zip(specs, keys, strict=True) if k not in done]
+    commit = git_commit()
+
+    if todo:
+        jobs = jobs or os.cpu_count() or 1
+        todo_specs, todo_keys = [s for s, _ in todo], [k for _, k in todo]
+        if executor == "local":
+            results: Iterable[dict] = _local_executor(todo_specs, todo_keys, commit, jobs)
+        elif executor == "ray":
+            results = _ray_executor(todo_specs, todo_keys, commit, address)
+        else:
+            raise ConfigError(f"unknown executor '{executor}' (expected 'local' or 'ray')")
+        _append_rows(
+            csv_path, results, total=len(todo), skipped=len(specs) - len(todo), progress=progress
+        )
+
+    wanted = set(keys)
+    rows = [r for r in read_rows(csv_path) if r["key"] in wanted]
+    summary = summarise(rows, cfg, quick=quick, knode_path=knode)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    from groundstation.experiments.plots import plot_fig3
+
+    plot_fig3(rows, out)
+    return summary
+
+
+def _append_rows(
+    csv_path: Path, results: Iterable[dict], *, total: int, skipped: int, progress: bool
+) -> None:
+    from tqdm import tqdm
+
+    if csv_path.exists():
+        # An interrupted run may have left half a line: cut it off before appending.
+        data = csv_path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            csv_path.write_bytes(data[: data.rfind(b"\n") + 1])
+    new_file = not csv_path.exists() or csv_path.stat().st_size == 0
+    with csv_path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        if new_file:
+            writer.writeheader()
+        bar = tqdm(
+            total=total,
+            desc=f"flights ({skipped} already done)",
+            disable=not progress,
+            unit="flight",
+        )
+        for row in results:
+            writer.writerow(row)
+            fh.flush()
+            os.fsync(fh.fileno())
+            bar.update(1)
+        bar.close()
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
+
+
+def summarise(rows: list[dict], cfg: SimStudyConfig, *, quick: bool, knode_path: str) -> dict:
+    """Mean RMSE per controller per case and overall; improvements of L1-KNODE-MPC-Int.
+
+    Seeded controllers (KNODE-MPC-Online) are first averaged over their runs at each grid point,
+    as the paper did, so every controller weighs each grid point once.
+    """
+    grid = cfg.quick if quick else cfg.grid
+    per_point: dict[tuple, list[float]] = {}
+    for r in rows:
+        point = (
+            r["controller"],
+            r["case"],
+            r["shape"],
+            float(r["radius_m"]),
+            float(r["speed_mps"]),
+        )
+        per_point.setdefault(point, []).append(float(r["rmse_m"]))
+    point_mean = {p: _mean(v) for p, v in per_point.items()}
+
+    mean_rmse: dict[str, dict[str, float]] = {}
+    for ctrl in grid.controllers:
+        mean_rmse[ctrl] = {}
+        for case in grid.cases:
+            vals = [v for (c, k, *_), v in point_mean.items() if c == ctrl and k == case]
+            mean_rmse[ctrl][case] = _mean(vals)
+        vals = [v for (c, *_), v in point_mean.items() if c == ctrl]
+        mean_rmse[ctrl]["overall"] = _mean(vals)
+
+    best = "l1_knode_mpc_int"
+    improvement = {}
+    if best in mean_rmse:
+        for ctrl in grid.controllers:
+            if ctrl == best:
+                continue
+            improvement[ctrl] = {
+                case: 1.0 - mean_rmse[best][case] / mean_rmse[ctrl][case]
+                for case in [*grid.cases, "overall"]
+            }
+    lowest = {
+        case: min(grid.controllers, key=lambda c, case=case: mean_rmse[c][case])
+        for case in [*grid.cases, "overall"]
+    }
+    return {
+        "study": cfg.name,
+        "quick": quick,
+        "flights": len(rows),
+        "diverged": sum(str(r["diverged"]) == "True" for r in rows),
+        "knode_model": knode_path,
+        "knode_sha256": _file_digest(Path(knode_path)),
+        "mean_rmse": mean_rmse,
+        "improvement_of_l1_knode_mpc_int": improvement,
+        "lowest_mean_rmse": lowest,
+        "paper": {
+            "l1_knode_mpc_int_mean_rmse_m": 0.2,
+            "l1_knode_mpc_int_min_improvement": 0.181,
+        },
+    }
