@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["TrackingMetrics", "position_rmse", "tracking_metrics"]
+__all__ = ["TrackingMetrics", "position_rmse", "recovery_time_s", "tracking_metrics"]
 
 
 @dataclass(frozen=True)
@@ -82,3 +82,25 @@ def tracking_metrics(p_m: ArrayLike, p_ref_m: ArrayLike) -> TrackingMetrics:
 def position_rmse(p_m: ArrayLike, p_ref_m: ArrayLike) -> float:
     """``sqrt(mean_k ||p_k − p_ref,k||²)``, m, of (K, 3) positions; see the module docstring."""
     return tracking_metrics(p_m, p_ref_m).rmse_m
+
+
+def recovery_time_s(
+    t_s: ArrayLike, error_m: ArrayLike, t_event_s: float, band_m: float = 0.05
+) -> float:
+    """Time from ``t_event_s`` until ``|error|`` stays within ``band_m`` for the rest of the
+    record, s: the last sample after the event outside the band, minus the event time (0
+    when it never leaves the band; ``inf`` when it is still outside at the end)."""
+    t = np.asarray(t_s, dtype=float)
+    e = np.abs(np.asarray(error_m, dtype=float))
+    if t.shape != e.shape or t.ndim != 1:
+        raise ValueError(f"t_s and error_m must be 1-D of one length, got {t.shape}, {e.shape}")
+    after = t >= t_event_s
+    if not np.any(after):
+        raise ValueError(f"no samples after the event at {t_event_s} s")
+    outside = after & (e > band_m)
+    if not np.any(outside):
+        return 0.0
+    last = int(np.flatnonzero(outside)[-1])
+    if last == t.size - 1:
+        return float("inf")
+    return float(t[last + 1] - t_event_s)

@@ -1,0 +1,353 @@
+"""The paper's physical experiments (Sec. IV-B, Figs. 6-8) in SITL lockstep.
+
+Each flight is the ground station (:mod:`groundstation.station`) against the emulator core
+in one process (:func:`groundstation.station.inproc.fly_in_process`: the same station and
+vehicle code as over MAVLink and Zenoh, without the sockets, so hundreds of flights are
+deterministic and fast). A run's seed draws the mocap noise and the start position jitter
+(and the online learner's initial weights). Per flight: position RMSE and horizontal RMSE
+over the trajectory segment, and the *height recovery time*: after the first payload
+attaches, the time until ``|z − z_ref|`` stays within ``recovery_band_m`` to the end of the
+flight (0 if it never leaves the band).
+
+Outputs (the conventions of the simulation study): ``flights.csv`` (one row per flight,
+written as each finishes, resumable by key), ``traces/<key>.npz`` (time, height and its
+reference, for Fig. 6), ``summary.json`` and PNGs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+from pydantic import Field
+from pydantic.dataclasses import dataclass as config_dataclass
+
+from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
+
+__all__ = ["HilStudyConfig", "hil_flight", "load_hil_config", "run_hil_study"]
+
+HIL_COLUMNS = [
+    "key",
+    "experiment",
+    "controller",
+    "seed",
+    "rmse_m",
+    "rmse_horizontal_m",
+    "rmse_vertical_m",
+    "height_recovery_s",
+    "max_height_drop_m",
+    "solve_median_ms",
+    "solve_p99_ms",
+    "fallbacks",
+    "duration_s",
+    "config_hash",
+    "git_commit",
+    "wall_s",
+]
+
+
+@config_dataclass(config=STRICT)
+class HilExperiment:
+    name: str
+    scenario: str
+    trajectory: str
+    duration_s: Annotated[float, Field(gt=0)]
+
+
+@config_dataclass(config=STRICT)
+class HilQuick:
+    runs: Annotated[int, Field(ge=1)]
+    experiments: tuple[str, ...]
+    duration_s: Annotated[float, Field(gt=0)]
+
+
+@config_dataclass(config=STRICT)
+class HilStudyConfig:
+    name: str
+    runs: Annotated[int, Field(ge=1)]
+    controllers: tuple[str, ...]
+    emulator: str
+    station: str
+    recovery_band_m: Annotated[float, Field(gt=0)]
+    position_noise_std_m: Annotated[float, Field(ge=0)]
+    attitude_noise_std_rad: Annotated[float, Field(ge=0)]
+    start_jitter_m: Annotated[float, Field(ge=0)]
+    experiments: tuple[HilExperiment, ...]
+    quick: HilQuick
+
+
+def load_hil_config(name_or_path: str | Path = "hil") -> HilStudyConfig:
+    cfg = load_toml(find_config(name_or_path, "study"), HilStudyConfig)
+    names = {e.name for e in cfg.experiments}
+    unknown = [n for n in cfg.quick.experiments if n not in names]
+    if unknown:
+        raise ConfigError(f"study {cfg.name}: quick.experiments {unknown} not in {sorted(names)}")
+    return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class HilSpec:
+    experiment: str
+    scenario: str
+    trajectory: str
+    duration_s: float
+    controller: str
+    seed: int
+    emulator: str
+    station: str
+    position_noise_std_m: float
+    attitude_noise_std_rad: float
+    start_jitter_m: float
+    recovery_band_m: float
+    model_sha256: str
+
+
+def _specs(cfg: HilStudyConfig, quick: bool, model_sha256: str) -> list[HilSpec]:
+    runs = cfg.quick.runs if quick else cfg.runs
+    exps = [e for e in cfg.experiments if not quick or e.name in cfg.quick.experiments]
+    out = []
+    for e in exps:
+        for c in cfg.controllers:
+            for seed in range(runs):
+                out.append(
+                    HilSpec(
+                        e.name,
+                        e.scenario,
+                        e.trajectory,
+                        cfg.quick.duration_s if quick else e.duration_s,
+                        c,
+                        seed,
+                        cfg.emulator,
+                        cfg.station,
+                        cfg.position_noise_std_m,
+                        cfg.attitude_noise_std_rad,
+                        cfg.start_jitter_m,
+                        cfg.recovery_band_m,
+                        model_sha256,
+                    )
+                )
+    return out
+
+
+def _key(spec: HilSpec) -> str:
+    """Hash of the spec and of every config file it reads (a changed file reruns it)."""
+    from firmware_sim.emulator import load_emulator_config
+
+    h = hashlib.sha256(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
+    emu = load_emulator_config(spec.emulator)
+    files = [
+        find_config(spec.emulator, "emulator"),
+        find_config(spec.station, "station"),
+        find_config(spec.scenario, "scenarios"),
+        find_config(spec.trajectory, "trajectories"),
+        find_config(spec.controller, "controllers"),
+        find_config(emu.vehicle, "vehicles"),
+        find_config(emu.firmware, "firmware"),
+    ]
+    for f in files:
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def hil_flight(spec: HilSpec, key: str, commit: str, traces_dir: str | None = None) -> dict:
+    """Fly one spec; its CSV row. Top level, so a process pool can call it."""
+    import time
+
+    import torch
+
+    from firmware_sim.emulator import load_emulator_config
+    from groundstation.metrics import recovery_time_s, tracking_metrics
+    from groundstation.station.app import first_payload_time_s, station_config_for
+    from groundstation.station.config import load_station_config
+    from groundstation.station.core import build_station_core
+    from groundstation.station.inproc import fly_in_process
+
+    torch.set_num_threads(1)
+    torch.manual_seed(spec.seed)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(spec.seed)
+    jitter = rng.uniform(-spec.start_jitter_m, spec.start_jitter_m, 2)
+    emu = load_emulator_config(spec.emulator)
+    emu = dataclasses.replace(
+        emu,
+        scenario=spec.scenario,
+        initial_position_m=(
+            emu.initial_position_m[0] + jitter[0],
+            emu.initial_position_m[1] + jitter[1],
+            emu.initial_position_m[2],
+        ),
+        mocap=dataclasses.replace(
+            emu.mocap,
+            position_noise_std_m=spec.position_noise_std_m,
+            attitude_noise_std_rad=spec.attitude_noise_std_rad,
+            seed=spec.seed,
+        ),
+    )
+    st_cfg = station_config_for(
+        load_station_config(spec.station),
+        controller=spec.controller,
+        trajectory=spec.trajectory,
+        duration_s=spec.duration_s,
+    )
+    st_cfg = dataclasses.replace(st_cfg, seed=spec.seed)
+    station = build_station_core(st_cfg, online_synchronous=True)
+    try:
+        flight = fly_in_process(station, emu)
+    finally:
+        station.controller.close()
+    start = station.mission.track_start_s
+    rows = [
+        (r, x)
+        for r, x in zip(flight.records, flight.truth_x, strict=True)
+        if r.command is not None and r.phase == "track" and r.mission_t_s >= start
+    ]
+    p = np.array([x[0:3] for _, x in rows])  # the truth, not the measurement
+    p_ref = np.array([r.p_ref_m for r, _ in rows])
+    t = np.array([r.t_s for r, _ in rows])
+    m = tracking_metrics(p, p_ref)
+    attach = first_payload_time_s(spec.scenario)
+    ez = p[:, 2] - p_ref[:, 2]
+    recovery, drop = float("nan"), float("nan")
+    if attach is not None and t[-1] > attach:
+        recovery = recovery_time_s(t, ez, attach, spec.recovery_band_m)
+        drop = float(-np.min(ez[t >= attach]))
+    solve = np.array([r.command.solve_time_s for r, _ in rows])
+    if traces_dir is not None:
+        np.savez_compressed(
+            Path(traces_dir) / f"{key}.npz", t_s=t, z_m=p[:, 2], z_ref_m=p_ref[:, 2],
+            p_m=p, p_ref_m=p_ref,
+        )  # fmt: skip
+    return {
+        "key": key,
+        "experiment": spec.experiment,
+        "controller": spec.controller,
+        "seed": spec.seed,
+        "rmse_m": m.rmse_m,
+        "rmse_horizontal_m": m.rmse_horizontal_m,
+        "rmse_vertical_m": m.rmse_vertical_m,
+        "height_recovery_s": recovery,
+        "max_height_drop_m": drop,
+        "solve_median_ms": 1e3 * float(np.median(solve)),
+        "solve_p99_ms": 1e3 * float(np.percentile(solve, 99)),
+        "fallbacks": sum(1 for r, _ in rows if r.command.fallback != "none"),
+        "duration_s": spec.duration_s,
+        "config_hash": key,
+        "git_commit": commit,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _pool(specs, keys, commit, traces, jobs):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    if jobs <= 1:
+        for s, k in zip(specs, keys, strict=True):
+            yield hil_flight(s, k, commit, traces)
+        return
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futs = [
+            pool.submit(hil_flight, s, k, commit, traces) for s, k in zip(specs, keys, strict=True)
+        ]
+        for f in as_completed(futs):
+            yield f.result()
+
+
+def _float(row: dict, col: str) -> float:
+    return float(row[col])
+
+
+def summarise_hil(rows: list[dict], cfg: HilStudyConfig, quick: bool) -> dict:
+    """Medians, interquartile ranges, recovery times and the paper's comparisons."""
+    out: dict = {"study": cfg.name, "quick": quick, "experiments": {}}
+    for exp in {r["experiment"] for r in rows}:
+        per: dict = {}
+        for c in cfg.controllers:
+            rs = [r for r in rows if r["experiment"] == exp and r["controller"] == c]
+            if not rs:
+                continue
+            rmse = np.array([_float(r, "rmse_m") for r in rs])
+            hor = np.array([_float(r, "rmse_horizontal_m") for r in rs])
+            rec = np.array([_float(r, "height_recovery_s") for r in rs])
+            q1, q3 = np.percentile(rmse, [25, 75])
+            per[c] = {
+                "runs": len(rs),
+                "median_rmse_m": float(np.median(rmse)),
+                "iqr_rmse_m": float(q3 - q1),
+                "mean_rmse_m": float(np.mean(rmse)),
+                "mean_horizontal_rmse_m": float(np.mean(hor)),
+                "median_height_recovery_s": float(np.median(rec)),
+                "mean_max_height_drop_m": float(
+                    np.mean([_float(r, "max_height_drop_m") for r in rs])
+                ),
+            }
+        cmp: dict = {}
+        base = per.get("mpc")
+        for c in ("l1_knode_mpc_direct", "l1_knode_mpc_int"):
+            if base and c in per:
+                cmp[f"{c}_median_rmse_below_mpc_pct"] = 100 * (
+                    1 - per[c]["median_rmse_m"] / base["median_rmse_m"]
+                )
+                cmp[f"{c}_mean_rmse_below_mpc_pct"] = 100 * (
+                    1 - per[c]["mean_rmse_m"] / base["mean_rmse_m"]
+                )
+                if base["iqr_rmse_m"] > 0:
+                    cmp[f"{c}_iqr_smaller_than_mpc_pct"] = 100 * (
+                        1 - per[c]["iqr_rmse_m"] / base["iqr_rmse_m"]
+                    )
+            if "l1_mpc" in per and c in per:
+                cmp[f"l1_mpc_horizontal_rmse_above_{c}_pct"] = 100 * (
+                    per["l1_mpc"]["mean_horizontal_rmse_m"] / per[c]["mean_horizontal_rmse_m"] - 1
+                )
+        out["experiments"][exp] = {"controllers": per, "comparisons": cmp}
+    return out
+
+
+def run_hil_study(
+    out_dir: str | Path,
+    *,
+    config: str | Path = "hil",
+    runs: int | None = None,
+    quick: bool = False,
+    jobs: int | None = None,
+    progress: bool = True,
+) -> dict:
+    from groundstation.experiments.results import append_rows, git_commit, read_rows
+    from groundstation.logbook.manifest import sha256_file
+    from groundstation.station.config import load_station_config
+
+    cfg = load_hil_config(config)
+    if runs is not None:
+        if runs < 1:
+            raise ConfigError(f"--runs must be at least 1, got {runs}")
+        cfg = dataclasses.replace(cfg, runs=runs)
+    out = Path(out_dir)
+    traces = out / "traces"
+    traces.mkdir(parents=True, exist_ok=True)
+    model = load_station_config(cfg.station).model_path()
+    specs = _specs(cfg, quick, sha256_file(model))
+    keys = [_key(s) for s in specs]
+    csv_path = out / "flights.csv"
+    done = {r["key"] for r in read_rows(csv_path, HIL_COLUMNS)}
+    todo = [(s, k) for s, k in zip(specs, keys, strict=True) if k not in done]
+    if todo:
+        commit = git_commit()
+        results = _pool([s for s, _ in todo], [k for _, k in todo], commit, str(traces),
+                        jobs or os.cpu_count() or 1)  # fmt: skip
+        append_rows(
+            csv_path, results, HIL_COLUMNS, total=len(todo), skipped=len(specs) - len(todo),
+            progress=progress,
+        )  # fmt: skip
+    wanted = set(keys)
+    rows = [r for r in read_rows(csv_path, HIL_COLUMNS) if r["key"] in wanted]
+    summary = summarise_hil(rows, cfg, quick)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    from groundstation.experiments.hil_plots import plot_hil
+
+    plot_hil(rows, cfg, out)
+    return summary

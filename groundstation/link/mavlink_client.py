@@ -1,0 +1,259 @@
+"""MAVLink 2 GCS client for the ground station: heartbeat, commands, setpoints, telemetry.
+
+A plain UDP socket on 127.0.0.1 sending to the one vehicle address it was given; datagrams
+from any other address are counted (``foreign_source``) and dropped, and nothing is ever sent
+to a sender we did not choose (unlike pymavlink's ``udpin``, which adds every sender as a
+client). Frames are parsed one datagram at a time with pymavlink's parser; bad ones are
+counted. NED/FRD ↔ ENU/FLU happens here, at the edge, through :mod:`firmware_sim.frames`.
+
+Setpoints: SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, ``type_mask`` 3135
+(acceleration only). Telemetry kept: HEARTBEAT (armed flag, PX4 custom mode), HIGHRES_IMU
+(specific force and rates, FRD → FLU), COMMAND_ACK (by command id).
+Every packet sent or received can be handed to ``on_packet(raw: bytes)`` (the tlog).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+from firmware_sim import frames
+from firmware_sim.vehicle import TYPE_MASK_ACCEL, parse_address
+from groundstation.station.core import ImuSample
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+
+mavlink = mavutil.mavlink
+
+__all__ = ["OFFBOARD_MAIN_MODE", "MavlinkClient"]
+
+OFFBOARD_MAIN_MODE = 6
+"""PX4 custom main mode of OFFBOARD (custom_mode = 6 << 16)."""
+
+
+class MavlinkClient:
+    """The station's side of the link. No I/O until :meth:`open`."""
+
+    def __init__(
+        self,
+        address: str,
+        system_id: int = 255,
+        component_id: int = 190,
+        target_system: int = 1,
+        target_component: int = 1,
+        clock: Callable[[], float] = time.monotonic,
+        on_packet: Callable[[bytes], None] | None = None,
+        signing=None,
+    ) -> None:
+        kind, host, port = parse_address(address)
+        if kind != "udpout":
+            raise ValueError(
+                f"the station sends to the vehicle: expected 'udpout:HOST:PORT', got {address!r}"
+            )
+        self.vehicle_address = (socket.gethostbyname(host), port)
+        self.target = (target_system, target_component)
+        self.clock = clock
+        self.on_packet = on_packet
+        self.signing = signing
+        self._out = mavlink.MAVLink(None, system_id, component_id)
+        self._parser = mavlink.MAVLink(None, 0, 0)
+        self._parser.robust_parsing = True
+        if signing is not None:
+            signing.setup_outgoing(self._out)
+            signing.setup_incoming(self._parser)
+        self._sock: socket.socket | None = None
+        self.counters: Counter = Counter()
+        """Rejected input by reason."""
+        self.received: Counter = Counter()
+        self.sent: Counter = Counter()
+        self.acks: dict[int, int] = {}
+        """Last COMMAND_ACK result per command id."""
+        self.heartbeat_arrival_s: float | None = None
+        self.armed = False
+        self.custom_mode = 0
+        self.imu: ImuSample | None = None
+        self.landed_state = mavlink.MAV_LANDED_STATE_UNDEFINED
+        self.imu_time_s = -1.0
+        """The vehicle's own stamp of the newest IMU sample (simulation time in SITL), s."""
+        self._next_heartbeat_s = 0.0
+
+    # ---- lifecycle
+
+    def open(self) -> MavlinkClient:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self._sock = sock
+        return self
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> MavlinkClient:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self._sock.getsockname()
+
+    @property
+    def on_ground(self) -> bool:
+        return self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    @property
+    def offboard(self) -> bool:
+        return (self.custom_mode >> 16) & 0xFF == OFFBOARD_MAIN_MODE
+
+    # ---- output
+
+    def _send(self, msg) -> None:
+        buf = msg.pack(self._out)
+        try:
+            self._sock.sendto(buf, self.vehicle_address)
+        except OSError:
+            self.counters["send_error"] += 1
+            return
+        self.sent[msg.get_type()] += 1
+        if self.on_packet is not None:
+            self.on_packet(buf)
+
+    def send_heartbeat_if_due(self, now_s: float | None = None) -> None:
+        now = self.clock() if now_s is None else now_s
+        if now >= self._next_heartbeat_s:
+            self._next_heartbeat_s = now + 1.0
+            self._send(
+                self._out.heartbeat_encode(
+                    mavlink.MAV_TYPE_GCS,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
+            )
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.acks.pop(command, None)
+        self._send(self._out.command_long_encode(*self.target, command, 0, *p))
+
+    def arm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def disarm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    def set_offboard(self) -> None:
+        self.command(
+            mavlink.MAV_CMD_DO_SET_MODE,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            OFFBOARD_MAIN_MODE,
+        )
+
+    def land(self) -> None:
+        self.command(mavlink.MAV_CMD_NAV_LAND)
+
+    def send_acceleration(self, accel_enu_mps2: np.ndarray, time_boot_ms: int = 0) -> None:
+        """The kinematic world acceleration setpoint (ENU, gravity excluded) as NED on the wire."""
+        a = frames.enu_to_ned(accel_enu_mps2)
+        msg = self._out.set_position_target_local_ned_encode(
+            time_boot_ms & 0xFFFFFFFF, *self.target, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCEL,
+            0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), float(a[2]), 0, 0,
+        )  # fmt: skip
+        self._send(msg)
+
+    # ---- input
+
+    def poll(self, max_datagrams: int = 1000) -> int:
+        """Handle pending datagrams; returns how many were read."""
+        n = 0
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue
+            n += 1
+            self.handle_datagram(data, addr)
+        return n
+
+    def handle_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        if addr != self.vehicle_address:
+            self.counters["foreign_source"] += 1
+            return
+        p = self._parser
+        try:
+            msgs = p.parse_buffer(data) or []
+        except Exception:
+            msgs = [None]
+        if p.buf_len() > 0:
+            msgs.append(None)  # a truncated frame at the end of the datagram
+        # A datagram holds whole frames: never let leftovers swallow the next datagram.
+        p.buf = bytearray()
+        p.buf_index = 0
+        p.expected_length = mavlink.HEADER_LEN_V1 + 2
+        p.have_prefix_error = False
+        for m in msgs:
+            if m is None or m.get_type() == "BAD_DATA":
+                self.counters["malformed"] += 1
+            elif m.get_msgId() < 0:
+                self.counters["unknown_message"] += 1
+            else:
+                try:
+                    self._dispatch(m)
+                except Exception:  # a field decoded but unusable: count, never crash
+                    self.counters["malformed"] += 1
+
+    def _dispatch(self, m) -> None:
+        kind = m.get_type()
+        if m.get_srcSystem() != self.target[0]:
+            self.counters["wrong_source_id"] += 1
+            return
+        self.received[kind] += 1
+        if self.on_packet is not None:
+            self.on_packet(m.get_msgbuf())
+        now = self.clock()
+        if kind == "HEARTBEAT":
+            if m.get_srcComponent() == self.target[1]:
+                self.heartbeat_arrival_s = now
+                self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.custom_mode = int(m.custom_mode)
+        elif kind == "HIGHRES_IMU":
+            f = frames.frd_to_flu([m.xacc, m.yacc, m.zacc])
+            w = frames.frd_to_flu([m.xgyro, m.ygyro, m.zgyro])
+            if np.all(np.isfinite(f)) and np.all(np.isfinite(w)):
+                self.imu = ImuSample(now, f, w)
+                self.imu_time_s = m.time_usec * 1e-6
+            else:
+                self.counters["non_finite"] += 1
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = int(m.landed_state)
+        elif kind == "COMMAND_ACK":
+            self.acks[int(m.command)] = int(m.result)
+
+    def wait(self, predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.005) -> bool:
+        """Poll until ``predicate()`` holds (sending heartbeats), up to ``timeout_s``."""
+        import select
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            self.send_heartbeat_if_due()
+            if predicate():
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            select.select([self._sock], [], [], min(poll_s, remaining))

@@ -1,0 +1,139 @@
+"""Zenoh mocap subscriber: validated poses with their arrival time, and counted rejects.
+
+Each sample on ``mocap/<body>/pose`` is CDR ``geometry_msgs/msg/PoseStamped`` (ENU, xyzw).
+A sample is rejected, counted by reason and dropped when it does not decode (malformed CDR),
+has another ``frame_id``, carries non-finite numbers, a quaternion whose norm is off by more
+than ``quat_norm_tol`` (a unit quaternion is re-normalised), or a stamp not after the last
+accepted one (out of order or repeated). Accepted samples are stamped with their arrival
+time on the subscriber's clock (``time.monotonic`` unless given) inside the Zenoh callback,
+which is where the mocap → setpoint latency starts.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.mocap import decode_pose_stamped, mocap_key, zenoh_loopback_config
+from groundstation.station.core import PoseSample
+
+__all__ = ["MocapSubscriber", "ReceivedPose", "validate_pose"]
+
+
+@dataclass(frozen=True)
+class ReceivedPose:
+    pose: PoseSample
+    arrival_s: float
+    """Subscriber clock when the sample arrived, s."""
+
+
+def validate_pose(
+    payload: bytes, frame_id: str, last_stamp_s: float | None, quat_norm_tol: float = 1e-3
+) -> PoseSample | str:
+    """The pose in ``payload``, or the reason it is rejected."""
+    try:
+        stamp, p, q, frame = decode_pose_stamped(payload)
+    except Exception:  # rosbags raises several types for bad CDR
+        return "malformed"
+    if frame != frame_id:
+        return "wrong_frame"
+    if not (math.isfinite(stamp) and np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        return "non_finite"
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > quat_norm_tol:
+        return "non_unit_quaternion"
+    if last_stamp_s is not None and stamp <= last_stamp_s:
+        return "out_of_order"
+    return PoseSample(stamp, p, q / norm)
+
+
+class MocapSubscriber:
+    """Subscribes to one body's poses; thread-safe access to the newest accepted one."""
+
+    def __init__(
+        self,
+        endpoint: str,
+        body: str = "cf1",
+        frame_id: str = "world",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.endpoint = endpoint
+        self.key = mocap_key(body)
+        self.frame_id = frame_id
+        self.clock = clock
+        self.rejected: Counter = Counter()
+        self.accepted = 0
+        self._cond = threading.Condition()
+        self._latest: ReceivedPose | None = None
+        self._last_stamp: float | None = None
+        self._session = None
+        self._sub = None
+
+    def open(self) -> MocapSubscriber:
+        import zenoh
+
+        self._session = zenoh.open(zenoh_loopback_config(self.endpoint, "connect"))
+        self._sub = self._session.declare_subscriber(self.key, self._on_sample)
+        return self
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> MocapSubscriber:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _on_sample(self, sample) -> None:
+        arrival = self.clock()
+        try:
+            payload = sample.payload.to_bytes()
+        except Exception:
+            payload = b""
+        self.handle_payload(payload, arrival)
+
+    def handle_payload(self, payload: bytes, arrival_s: float) -> bool:
+        """Validate one payload (the callback's body; tests call it directly)."""
+        with self._cond:
+            result = validate_pose(payload, self.frame_id, self._last_stamp)
+            if isinstance(result, str):
+                self.rejected[result] += 1
+                return False
+            self._last_stamp = result.stamp_s
+            self._latest = ReceivedPose(result, arrival_s)
+            self.accepted += 1
+            self._cond.notify_all()
+            return True
+
+    def latest(self) -> ReceivedPose | None:
+        with self._cond:
+            return self._latest
+
+    def wait_newer(self, stamp_s: float | None, timeout_s: float) -> ReceivedPose | None:
+        """The newest pose stamped after ``stamp_s`` (None: any), waiting up to ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                got = self._latest
+                if got is not None and (stamp_s is None or got.pose.stamp_s > stamp_s + 1e-9):
+                    return got
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def wait_stamp(self, stamp_s: float, timeout_s: float) -> ReceivedPose | None:
+        """The newest pose stamped at or after ``stamp_s`` (lockstep), waiting up to the timeout."""
+        return self.wait_newer(stamp_s - 2e-9, timeout_s)

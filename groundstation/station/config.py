@@ -1,0 +1,84 @@
+"""The ground station's settings (``configs/station/*.toml``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field
+from pydantic.dataclasses import dataclass
+
+from firmware_sim.config import STRICT, find_config, load_toml
+
+__all__ = ["DEFAULT_GS_MODEL", "StationConfig", "load_station_config"]
+
+DEFAULT_GS_MODEL = Path(__file__).resolve().parents[1] / "data" / "knode4_gs.json"
+"""The shipped 9 -> 6 KNODE model (4 tanh units); README says how it is regenerated."""
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+@dataclass(config=STRICT)
+class MissionConfig:
+    trajectory: str = "circle_1m_0p4mps"
+    """Name under configs/trajectories/ or a path."""
+    duration_s: PositiveFloat | None = None
+    """Trajectory segment length, s (None: the trajectory file's duration_s)."""
+    takeoff_s: NonNegFloat = 3.0
+    """Minimum-jerk climb from the start position to the trajectory's start, s."""
+    settle_s: NonNegFloat = 1.0
+    """Hover at the trajectory's start before it begins, s."""
+
+
+@dataclass(config=STRICT)
+class EstimatorConfig:
+    tau_s: NonNegFloat = 0.05
+    """Complementary velocity filter's crossover time constant, s (corner 20 rad/s)."""
+    max_gap_s: PositiveFloat = 0.1
+    use_imu: bool = True
+    """Use HIGHRES_IMU for the high-pass branch (else the commanded acceleration)."""
+    imu_max_age_s: PositiveFloat = 0.05
+    """An IMU sample older than this (station clock) is not used, s."""
+
+
+@dataclass(config=STRICT)
+class WatchdogConfig:
+    stale_after_s: PositiveFloat = 0.03
+    """Mocap age at which the station stops tracking and commands hover, s."""
+    land_after_s: PositiveFloat = 0.5
+    """Stale for this long: land (the mission resumes only on an explicit command), s."""
+
+
+@dataclass(config=STRICT)
+class StationConfig:
+    controller: str = "l1_knode_mpc_int"
+    """Name under configs/controllers/ (its ``model`` and ``l1`` switches are used)."""
+    period_s: PositiveFloat = 0.01
+    """Control period = mocap period, s (100 Hz)."""
+    mpc: str = "accel_rti"
+    l1: str = "gs_translational"
+    online: str = "online_gs"
+    knode_model: str = ""
+    """Path of the 9 -> 6 KNODE model; "" = the shipped groundstation/data/knode4_gs.json."""
+    seed: int = 0
+    mission: MissionConfig = dataclasses.field(default_factory=MissionConfig)
+    estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
+    watchdog: WatchdogConfig = dataclasses.field(default_factory=WatchdogConfig)
+    mocap_body: str = "cf1"
+    zenoh: str = "tcp/127.0.0.1:7447"
+    """The emulator's Zenoh endpoint (we connect)."""
+    mavlink: str = "udpout:127.0.0.1:14540"
+    """The vehicle's MAVLink endpoint (we send to it, and accept only its frames)."""
+    system_id: Annotated[int, Field(ge=1, le=255)] = 255
+    component_id: Annotated[int, Field(ge=0, le=255)] = 190
+    signing_key_file: str = ""
+    """MAVLink 2 signing key file ("" = unsigned)."""
+
+    def model_path(self) -> Path:
+        return Path(self.knode_model) if self.knode_model else DEFAULT_GS_MODEL
+
+
+def load_station_config(name_or_path: str | Path = "default") -> StationConfig:
+    return load_toml(find_config(name_or_path, "station"), StationConfig)

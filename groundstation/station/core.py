@@ -1,0 +1,282 @@
+"""One ground-station control step from a clock reading and the inputs; no transports inside.
+
+The same :class:`StationCore` runs in realtime, in lockstep and in replay: the runner
+(:mod:`.runner`) or the replayer reads the transports (or the log), builds a
+:class:`StationInputs` and calls :meth:`StationCore.step`, which returns the setpoint to send
+and a :class:`StepRecord` of everything computed. Given the same inputs, the step is
+deterministic (the MPC's wall clock is injectable, and the online learner trains inside the
+step when ``online_synchronous``), which is what replay checks.
+
+Phases:
+
+``track``
+    The mission clock runs; the controller tracks the mission reference.
+``hold``
+    Mocap went stale (or the operator asked): the mission clock stops. While mocap is stale
+    the setpoint is zero acceleration (level, hover thrust: the firmware's own hover); once
+    it is fresh again the controller holds the position where the hold began. After
+    ``land_after_s`` of staleness the station asks the vehicle to land. Tracking resumes
+    only on an explicit ``resume`` command.
+``land``
+    The station has asked the vehicle to land and sends no more setpoints.
+``done``
+    The mission ended; the runner lands the vehicle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from groundstation.station.config import StationConfig
+from groundstation.station.controllers import AccelCommand, AccelController
+from groundstation.station.estimation import VelocityEstimator, world_acceleration
+from groundstation.station.mission import Mission
+from groundstation.station.watchdog import MocapWatchdog
+
+__all__ = [
+    "ImuSample",
+    "PoseSample",
+    "StationCore",
+    "StationInputs",
+    "StepRecord",
+    "build_station_core",
+]
+
+PHASES = ("track", "hold", "land", "done")
+COMMANDS = ("resume", "hold", "land")
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """A validated mocap pose (world ENU, body → world quaternion)."""
+
+    stamp_s: float
+    """The sample's own time stamp (mocap clock = simulation clock in SITL), s."""
+    p_m: np.ndarray
+    q_wxyz: np.ndarray
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """A HIGHRES_IMU reading converted to FLU."""
+
+    stamp_s: float
+    """Station-clock time it arrived, s."""
+    specific_force_body_mps2: np.ndarray
+    gyro_body_radps: np.ndarray
+
+
+@dataclass(frozen=True)
+class StationInputs:
+    """What the station has at one step: the clock, the newest unseen pose, the IMU, commands."""
+
+    t_s: float
+    """Station clock now, s (simulation time in lockstep)."""
+    pose: PoseSample | None = None
+    """The newest pose not yet given to the core (None: nothing new)."""
+    pose_arrival_s: float | None = None
+    """Station-clock time the pose arrived, s (defaults to ``t_s``)."""
+    imu: ImuSample | None = None
+    """The newest IMU sample (may repeat)."""
+    command: str | None = None
+    """Operator command this step: ``resume``, ``hold`` or ``land``."""
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """Everything one step computed (the logbook's per-step record)."""
+
+    t_s: float
+    phase: str
+    mission_t_s: float
+    setpoint_mps2: np.ndarray | None
+    """Acceleration setpoint sent (world ENU, m/s²), None when nothing is sent."""
+    action: str | None
+    """``"land"`` when the runner must send a land command now."""
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    q_wxyz: np.ndarray
+    p_ref_m: np.ndarray
+    v_ref_mps: np.ndarray
+    a_ref_mps2: np.ndarray
+    mocap_age_s: float
+    mocap_gaps: int
+    command: AccelCommand | None
+    """The controller's output and internals (None when the controller did not run)."""
+
+
+@dataclass
+class StationCore:
+    config: StationConfig
+    controller: AccelController
+    mission_template: Mission
+    """Trajectory and timing; its start is replaced by the first pose."""
+    mission: Mission | None = None
+    estimator: VelocityEstimator = field(init=False)
+    watchdog: MocapWatchdog = field(init=False)
+
+    def __post_init__(self) -> None:
+        e, w = self.config.estimator, self.config.watchdog
+        self.estimator = VelocityEstimator(e.tau_s, e.max_gap_s)
+        self.watchdog = MocapWatchdog(w.stale_after_s, w.land_after_s, self.config.period_s)
+        self.phase = "track"
+        self.mission_t_s = 0.0
+        self._last_t_s: float | None = None
+        self._pose: PoseSample | None = None
+        self._v = np.zeros(3)
+        self._hold_at: np.ndarray | None = None
+        self._last_setpoint = np.zeros(3)
+        self._landing_requested = False
+        self.steps = 0
+
+    # ---- helpers
+
+    def _reference(self, t0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n, dt = self.controller.horizon
+        taus = t0 + dt * np.arange(n + 1)
+        if self._hold_at is not None:
+            p = np.tile(self._hold_at, (n + 1, 1))
+            return p, np.zeros((n + 1, 3)), np.zeros((n, 3))
+        p, v, a = self.mission.sample(taus)
+        return p, v, a[:n]
+
+    def _accel_for_estimator(self, inp: StationInputs, q_wxyz: np.ndarray) -> np.ndarray:
+        e = self.config.estimator
+        if e.use_imu and inp.imu is not None and inp.t_s - inp.imu.stamp_s <= e.imu_max_age_s:
+            return world_acceleration(inp.imu.specific_force_body_mps2, q_wxyz)
+        return self._last_setpoint
+
+    # ---- the step
+
+    def step(self, inp: StationInputs) -> StepRecord:
+        t = inp.t_s
+        elapsed = self.config.period_s if self._last_t_s is None else t - self._last_t_s
+        self._last_t_s = t
+        self.steps += 1
+        if inp.pose is not None:
+            pose = inp.pose
+            a_w = self._accel_for_estimator(inp, pose.q_wxyz)
+            self._v = self.estimator.update(pose.stamp_s, pose.p_m, a_w)
+            self._pose = pose
+            arrival = t if inp.pose_arrival_s is None else inp.pose_arrival_s
+            self.watchdog.sample(arrival, pose.stamp_s)
+            if self.mission is None:
+                m = self.mission_template
+                self.mission = Mission(
+                    m.trajectory, tuple(pose.p_m), m.takeoff_s, m.settle_s, m.duration_s
+                )
+        stale = self.watchdog.stale(t)
+        action = None
+
+        if inp.command is not None:
+            self._apply_command(inp.command)
+        if self.phase == "track" and stale:
+            self._enter_hold()
+        if self.phase == "hold" and stale and self.watchdog.should_land(t):
+            self.phase = "land"
+        if self.phase == "land" and not self._landing_requested:
+            self._landing_requested = True
+            action = "land"
+
+        p = self._pose.p_m if self._pose is not None else np.full(3, np.nan)
+        q = self._pose.q_wxyz if self._pose is not None else np.array([1.0, 0, 0, 0])
+        cmd, setpoint = None, None
+        p_ref = v_ref = np.full(3, np.nan)
+        a_ref = np.full(3, np.nan)
+        if self.phase in ("track", "hold") and self.mission is not None and not stale:
+            if self.phase == "track" and self.mission_t_s >= self.mission.end_s:
+                self.phase = "done"
+            else:
+                pr, vr, ar = self._reference(self.mission_t_s)
+                cmd = self.controller.update(t, np.concatenate([p, self._v]), pr, vr, ar, elapsed)
+                setpoint = cmd.accel_mps2
+                p_ref, v_ref, a_ref = pr[0], vr[0], ar[0]
+        if self.phase == "hold" and stale:
+            setpoint = np.zeros(3)  # level at hover thrust: the firmware's own hover
+        if setpoint is not None:
+            self._last_setpoint = setpoint
+        record = StepRecord(
+            t_s=t,
+            phase=self.phase,
+            mission_t_s=self.mission_t_s,
+            setpoint_mps2=None if setpoint is None else np.array(setpoint),
+            action=action,
+            p_m=np.array(p),
+            v_mps=self._v.copy(),
+            q_wxyz=np.array(q),
+            p_ref_m=np.array(p_ref),
+            v_ref_mps=np.array(v_ref),
+            a_ref_mps2=np.array(a_ref),
+            mocap_age_s=self.watchdog.age_s(t),
+            mocap_gaps=self.watchdog.gaps,
+            command=cmd,
+        )
+        if self.phase == "track" and cmd is not None:
+            self.mission_t_s += self.config.period_s
+        return record
+
+    def _enter_hold(self) -> None:
+        self.phase = "hold"
+        self._hold_at = None if self._pose is None else np.array(self._pose.p_m)
+
+    def _apply_command(self, command: str) -> None:
+        if command not in COMMANDS:
+            raise ValueError(f"unknown station command {command!r}; known: {COMMANDS}")
+        if command == "hold" and self.phase == "track":
+            self._enter_hold()
+        elif command == "land" and self.phase != "land":
+            self.phase = "land"
+        elif command == "resume" and self.phase == "hold":
+            self.phase = "track"
+            self._hold_at = None
+            self.controller.mpc.reset()  # the plan toward the hold point is no warm start
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in ("land", "done")
+
+
+def build_station_core(
+    config: StationConfig,
+    *,
+    online_synchronous: bool = True,
+    mpc_clock=None,
+    trajectory=None,
+) -> StationCore:
+    """The core for ``config``: controller, mission template, estimator and watchdog.
+
+    ``online_synchronous``: the online learner trains inside the step (lockstep, replay);
+    ``mpc_clock``: the MPC's wall clock (replay passes a frozen one, so that no overrun
+    fires); ``trajectory`` overrides the config's.
+    """
+    from groundstation.control.accel_mpc import load_accel_mpc_config
+    from groundstation.models.knode import load_model
+    from groundstation.reference import load_trajectory, load_trajectory_config
+    from groundstation.station.controllers import build_accel_controller
+
+    mpc_config = load_accel_mpc_config(config.mpc)
+    mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
+    from groundstation.control.controllers import load_controller_config
+
+    needs_model = load_controller_config(config.controller).model != "nominal"
+    knode = load_model(config.model_path()) if needs_model else None
+    controller = build_accel_controller(
+        config.controller,
+        mpc_config,
+        config.l1,
+        knode,
+        config.online,
+        config.period_s,
+        seed=config.seed,
+        online_synchronous=online_synchronous,
+        clock=mpc_clock,
+    )
+    m = config.mission
+    traj_cfg = load_trajectory_config(m.trajectory)
+    traj = trajectory if trajectory is not None else load_trajectory(m.trajectory)
+    duration = m.duration_s if m.duration_s is not None else traj_cfg.duration_s
+    mission = Mission(traj, (0.0, 0.0, 0.0), m.takeoff_s, m.settle_s, duration)
+    return StationCore(config, controller, mission)

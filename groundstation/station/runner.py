@@ -1,0 +1,202 @@
+"""The station's loops over the wire: MAVLink to the vehicle, Zenoh mocap in, realtime or lockstep.
+
+Per step: take the newest mocap pose (and the newest IMU sample), run
+:meth:`StationCore.step`, send the setpoint at once. The loop timing measured is the
+*latency* from the pose's arrival (inside the Zenoh callback) to its setpoint leaving the
+socket, and a *deadline miss* is a latency above one control period.
+
+Realtime: the loop wakes on every new pose, or after one period without one (so the
+watchdog can see staleness); the station clock is ``time.monotonic``.
+
+Lockstep (the emulator's ``--lockstep`` protocol, :mod:`firmware_sim.emulator`): the station
+clock is the simulation time. After setpoint k the loop waits for the pose stamped
+``(k+1)T`` and for the IMU sample of that instant (telemetry follows the pose on another
+socket), so every run sees the same inputs. A pose that does not come within
+``pose_timeout_s`` of wall time (a mocap dropout) makes that step run without one.
+
+Start: wait for the vehicle's HEARTBEAT and a first pose (in lockstep, zero-acceleration
+setpoints to the disarmed vehicle advance time until a pose is seen), then arm, send the
+first setpoint and switch to OFFBOARD (MAVSDK's order). End (mission done, a land action,
+or ``stop`` set, e.g. by Ctrl-C): command NAV_LAND and wait until the vehicle disarms on
+touchdown (lockstep: keep the clock moving with setpoints, which LAND ignores).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from groundstation.link.mavlink_client import MavlinkClient
+from groundstation.link.mocap_subscriber import MocapSubscriber
+from groundstation.station.core import ImuSample, StationCore, StationInputs, StepRecord
+
+__all__ = ["LinkError", "StepTiming", "WireFlight", "fly_over_wire"]
+
+log = logging.getLogger("groundstation")
+
+
+class LinkError(RuntimeError):
+    """The vehicle or the mocap stream could not be reached."""
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    latency_s: float
+    """Pose arrival → setpoint sent, wall clock, s (nan when no pose came this step)."""
+    step_wall_s: float
+    """Wall time of :meth:`StationCore.step`, s."""
+
+
+@dataclass
+class WireFlight:
+    records: list[StepRecord] = field(default_factory=list)
+    inputs: list[StationInputs] = field(default_factory=list)
+    timing: list[StepTiming] = field(default_factory=list)
+    deadline_misses: int = 0
+    landed: bool = False
+    link_counters: dict = field(default_factory=dict)
+    mocap_rejected: dict = field(default_factory=dict)
+
+    def latencies_s(self) -> np.ndarray:
+        lat = np.array([t.latency_s for t in self.timing])
+        return lat[np.isfinite(lat)]
+
+
+def fly_over_wire(
+    station: StationCore,
+    *,
+    lockstep: bool,
+    stop: threading.Event | None = None,
+    on_step: Callable[[StationInputs, StepRecord, StepTiming], None] | None = None,
+    on_packet: Callable[[bytes], None] | None = None,
+    command_source: Callable[[], str | None] | None = None,
+    connect_timeout_s: float = 15.0,
+    pose_timeout_s: float = 0.5,
+    land_timeout_s: float = 20.0,
+    max_duration_s: float | None = None,
+    signing=None,
+) -> WireFlight:
+    """Fly ``station``'s mission against a running emulator (module docstring)."""
+    cfg = station.config
+    T = cfg.period_s
+    stop = stop or threading.Event()
+    flight = WireFlight()
+    mocap = MocapSubscriber(cfg.zenoh, cfg.mocap_body)
+    link = MavlinkClient(
+        cfg.mavlink, cfg.system_id, cfg.component_id, on_packet=on_packet, signing=signing
+    )
+    with mocap.open(), link.open():
+        if not link.wait(lambda: link.heartbeat_arrival_s is not None, connect_timeout_s):
+            raise LinkError(
+                f"no HEARTBEAT from the vehicle at {cfg.mavlink} in {connect_timeout_s} s"
+            )
+        got = _first_pose(mocap, link, lockstep, connect_timeout_s)
+        if got is None:
+            raise LinkError(
+                f"no mocap pose on '{mocap.key}' via {cfg.zenoh} in {connect_timeout_s} s"
+            )
+        t0_wall = time.monotonic()
+        last_stamp = None
+        t_base, k_base = got.pose.stamp_s, 0
+        t_sim = t_base
+        k = 0
+        engaged = False
+        while True:
+            if lockstep:
+                if k > 0:
+                    # Stamps as base + n T (not a running sum: no drift of the float).
+                    t_sim = t_base + (k - k_base) * T
+                    got = mocap.wait_stamp(t_sim, pose_timeout_s)
+                    if got is not None and got.pose.stamp_s > t_sim + 0.5 * T:
+                        t_base, k_base = got.pose.stamp_s, k  # the emulator is ahead
+                        t_sim = t_base
+                    _wait_imu(link, t_sim, 0.05)
+                t_now = t_sim
+            else:
+                got = mocap.wait_newer(last_stamp, T)
+                link.poll()
+                t_now = time.monotonic() - t0_wall
+            link.send_heartbeat_if_due()
+            new = got is not None and (last_stamp is None or got.pose.stamp_s > last_stamp)
+            pose = got.pose if new else None
+            if new:
+                last_stamp = got.pose.stamp_s
+            imu = link.imu
+            if imu is not None and lockstep:
+                imu = ImuSample(t_now, imu.specific_force_body_mps2, imu.gyro_body_radps)
+            elif imu is not None:
+                imu = ImuSample(
+                    imu.stamp_s - t0_wall, imu.specific_force_body_mps2, imu.gyro_body_radps
+                )
+            arrival = None
+            if new:
+                arrival = t_now if lockstep else got.arrival_s - t0_wall
+            command = command_source() if command_source is not None else None
+            if stop.is_set() and station.phase not in ("land", "done"):
+                command = "land"
+            inp = StationInputs(t_now, pose, arrival, imu, command)
+            w0 = time.perf_counter()
+            rec = station.step(inp)
+            step_wall = time.perf_counter() - w0
+            if rec.setpoint_mps2 is not None:
+                if not engaged:
+                    link.arm()
+                link.send_acceleration(rec.setpoint_mps2, int(t_now * 1000))
+                if not engaged:
+                    link.set_offboard()
+                    engaged = True
+            elif lockstep and rec.action is None and not station.finished:
+                link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
+            latency = time.monotonic() - got.arrival_s if new else float("nan")
+            timing = StepTiming(latency, step_wall)
+            if new and latency > T:
+                flight.deadline_misses += 1
+            flight.inputs.append(inp)
+            flight.records.append(rec)
+            flight.timing.append(timing)
+            if on_step is not None:
+                on_step(inp, rec, timing)
+            k += 1
+            out_of_time = max_duration_s is not None and t_now >= max_duration_s
+            if rec.action == "land" or station.phase == "done" or out_of_time:
+                break
+        link.land()
+        flight.landed = _wait_landed(link, lockstep, land_timeout_s, T)
+        flight.link_counters = dict(link.counters)
+        flight.mocap_rejected = dict(mocap.rejected)
+    return flight
+
+
+def _first_pose(mocap: MocapSubscriber, link: MavlinkClient, lockstep: bool, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = mocap.wait_newer(None, 0.3)
+        if got is not None:
+            return got
+        if lockstep:
+            # The pose of t = 0 went out before we subscribed: advance the disarmed vehicle.
+            link.send_acceleration(np.zeros(3))
+        link.poll()
+        link.send_heartbeat_if_due()
+    return None
+
+
+def _wait_imu(link: MavlinkClient, t_s: float, timeout_s: float) -> None:
+    link.wait(lambda: link.imu_time_s >= t_s - 5e-6, timeout_s, poll_s=0.001)
+
+
+def _wait_landed(link: MavlinkClient, lockstep: bool, timeout_s: float, period_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    link.poll()
+    while time.monotonic() < deadline:
+        if lockstep:
+            link.send_acceleration(np.zeros(3))  # LAND ignores it; it advances the clock
+            time.sleep(0.0005)
+        if link.wait(lambda: link.on_ground or not link.armed, 0.0 if lockstep else period_s):
+            return True
+    return False
