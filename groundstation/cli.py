@@ -1,6 +1,7 @@
 """``groundstation``: fly, train, study and benchmark L1-KNODE-MPC.
 
-Subcommands (kept stable for scripts): ``demo``, ``sim``, ``train``, ``study``, ``bench``.
+Subcommands (kept stable for scripts): ``demo``, ``fly``, ``replay``, ``compare``, ``sim``,
+``train``, ``study``, ``bench``.
 """
 
 from __future__ import annotations
@@ -29,13 +30,46 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser(
-        "demo", help="one short flight per controller on Case 2, with an RMSE table"
+        "demo",
+        help="the paper's experiment in SITL: emulator + ground station (+ dashboard), "
+        "L1-KNODE-MPC-Int, 1 m circle, 2 g payload at 18.5 s",
     )
-    demo.add_argument("--duration", type=_positive_float, default=8.0, help="seconds per flight")
-    demo.add_argument("--scenario", default="case2")
-    demo.add_argument("--trajectory", default="circle_3m_1mps")
-    demo.add_argument("--knode", default=None, help="KNODE model file (default: the shipped one)")
-    demo.set_defaults(func=_cmd_demo)
+    demo.add_argument(
+        "--duration", type=_positive_float, default=None,
+        help="trajectory seconds after take-off and settling (default: 25)",
+    )  # fmt: skip
+    demo.add_argument("--controller", default="l1_knode_mpc_int")
+    demo.add_argument("--lockstep", action="store_true", help="as fast as the machine allows")
+    _station_io_args(demo)
+    demo.set_defaults(func=_station("cmd_demo"))
+
+    fly = sub.add_parser("fly", help="fly a running emulator (firmware-sim) over MAVLink + Zenoh")
+    fly.add_argument("--config", default="default", help="station config (configs/station)")
+    fly.add_argument("--controller", default=None)
+    fly.add_argument("--trajectory", default=None)
+    fly.add_argument("--duration", type=_positive_float, default=None, help="trajectory seconds")
+    fly.add_argument("--lockstep", action="store_true", help="the emulator runs --lockstep")
+    fly.add_argument("--mavlink", default=None, help="vehicle address, udpout:HOST:PORT")
+    fly.add_argument("--zenoh", default=None, help="the emulator's Zenoh endpoint")
+    _station_io_args(fly)
+    fly.set_defaults(func=_station("cmd_fly"))
+
+    replay = sub.add_parser("replay", help="re-feed a recorded station run to the station core")
+    replay.add_argument("log", help="a run directory under logs/")
+    replay.add_argument("--check", action="store_true", help="setpoints must equal the log's")
+    replay.add_argument("--dashboard", action="store_true", help="show the run in the dashboard")
+    replay.add_argument("--host", default="127.0.0.1")
+    replay.add_argument("--port", type=int, default=8080)
+    replay.set_defaults(func=_station("cmd_replay"))
+
+    compare = sub.add_parser(
+        "compare", help="one short in-process flight per controller on Case 2, RMSE table"
+    )
+    compare.add_argument("--duration", type=_positive_float, default=8.0, help="s per flight")
+    compare.add_argument("--scenario", default="case2")
+    compare.add_argument("--trajectory", default="circle_3m_1mps")
+    compare.add_argument("--knode", default=None, help="KNODE model (default: the shipped one)")
+    compare.set_defaults(func=_cmd_compare)
 
     sim = sub.add_parser("sim", help="one in-process flight of one controller")
     sim.add_argument("--controller", default="l1_knode_mpc_int")
@@ -52,7 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument(
         "--sim", action="store_true", help="the simulation study's model (3 m circle data)"
     )
+    src.add_argument("--log", help="a recorded station run: the ground station's 9 -> 6 model")
     train.add_argument("--out", required=True, help="where to write the model")
+    train.add_argument(
+        "--training-config", default="gs_knode4", help="configs/learning (with --log)"
+    )
+    train.add_argument(
+        "--include-takeoff", dest="trajectory_only", action="store_false",
+        help="with --log: train on the take-off too (default: the trajectory only)",
+    )  # fmt: skip
     train.set_defaults(func=_cmd_train)
 
     study = sub.add_parser("study", help="the paper's experiments")
@@ -73,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     simst.add_argument("--knode", default=None, help="KNODE model (default: the shipped one)")
     simst.set_defaults(func=_cmd_study_sim)
 
+    hil = study_sub.add_parser("hil", help="the physical experiments in SITL (Figs. 6-8)")
+    hil.add_argument("--config", default="hil", help="study config (configs/study)")
+    hil.add_argument("--out", required=True)
+    hil.add_argument("--runs", type=int, default=None, help="seeded runs per method (default 10)")
+    hil.add_argument("--jobs", type=int, default=None, help="parallel flights (default: cores)")
+    hil.add_argument("--quick", action="store_true", help="one short run per method (CI)")
+    hil.set_defaults(func=_station("cmd_study_hil"))
+
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
     plant = bench_sub.add_parser("plant", help="plant steps per second")
@@ -86,6 +136,24 @@ def build_parser() -> argparse.ArgumentParser:
     solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
     solver.set_defaults(func=_cmd_bench_solver)
     return parser
+
+
+def _station_io_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-dir", default="logs", help="where run directories are written")
+    p.add_argument("--headless", action="store_true", help="no dashboard")
+    p.add_argument("--host", default="127.0.0.1", help="dashboard address (loopback default)")
+    p.add_argument("--port", type=int, default=8080, help="dashboard port")
+
+
+def _station(name: str):
+    """A subcommand implemented in groundstation.station.commands (imported when run)."""
+
+    def run(args: argparse.Namespace) -> int:
+        from groundstation.station import commands
+
+        return getattr(commands, name)(args)
+
+    return run
 
 
 def _load_knode(path: str | None):
@@ -116,7 +184,7 @@ def _fly(
         ctrl.close()
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
+def _cmd_compare(args: argparse.Namespace) -> int:
     import numpy as np
 
     from groundstation.control.controllers import controller_names, load_controller_config
@@ -165,6 +233,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.log:
+        from groundstation.station.commands import cmd_train_log
+
+        return cmd_train_log(args)
     from groundstation.experiments.knode_sim import train_sim_knode
     from groundstation.models.knode import hover_thrust_N
 

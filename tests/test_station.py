@@ -185,7 +185,7 @@ def test_core_holds_on_stale_mocap_lands_and_resumes_only_on_command():
 
 @pytest.mark.parametrize("controller", ["mpc", "l1_knode_mpc_direct", "l1_knode_mpc_int"])
 def test_in_process_lockstep_flight_tracks_the_circle(controller):
-    station = build_station_core(_short_config(controller, duration_s=6.0))
+    station = build_station_core(_short_config(controller, duration_s=6.0), deadline=False)
     flight = fly_in_process(station, load_emulator_config("default"))
     assert flight.records[-1].phase == "done"
     rows = [

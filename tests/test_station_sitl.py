@@ -47,7 +47,7 @@ def test_lockstep_flight_over_mavlink_and_zenoh(ports, tmp_path):
     )
     try:
         cfg = _station("l1_knode_mpc_int", 10.0, zport, mport, takeoff_s=2.0, settle_s=0.5)
-        station = build_station_core(cfg)
+        station = build_station_core(cfg, deadline=False)
         flight = fly_over_wire(station, lockstep=True)
     finally:
         code = stop_process(proc)

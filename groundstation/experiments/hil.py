@@ -195,7 +195,7 @@ def hil_flight(spec: HilSpec, key: str, commit: str, traces_dir: str | None = No
         duration_s=spec.duration_s,
     )
     st_cfg = dataclasses.replace(st_cfg, seed=spec.seed)
-    station = build_station_core(st_cfg, online_synchronous=True)
+    station = build_station_core(st_cfg, online_synchronous=True, deadline=False)
     try:
         flight = fly_in_process(station, emu)
     finally:

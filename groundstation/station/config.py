@@ -82,3 +82,25 @@ class StationConfig:
 
 def load_station_config(name_or_path: str | Path = "default") -> StationConfig:
     return load_toml(find_config(name_or_path, "station"), StationConfig)
+
+
+def station_config_from_dict(data: dict) -> StationConfig:
+    """Rebuild a :class:`StationConfig` from ``dataclasses.asdict`` output (a log manifest)."""
+    import typing
+
+    def build(cls, d):
+        hints = typing.get_type_hints(cls)
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            value, tp = d[f.name], hints[f.name]
+            if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+                value = build(tp, value)
+            kw[f.name] = value
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+        return cls(**kw)
+
+    return build(StationConfig, data)

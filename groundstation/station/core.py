@@ -245,12 +245,17 @@ def build_station_core(
     online_synchronous: bool = True,
     mpc_clock=None,
     trajectory=None,
+    deadline: bool = True,
 ) -> StationCore:
     """The core for ``config``: controller, mission template, estimator and watchdog.
 
     ``online_synchronous``: the online learner trains inside the step (lockstep, replay);
     ``mpc_clock``: the MPC's wall clock (replay passes a frozen one, so that no overrun
-    fires); ``trajectory`` overrides the config's.
+    fires); ``trajectory`` overrides the config's. ``deadline=False`` switches the MPC's
+    wall-clock budget off: in lockstep, simulated time does not pass while the station
+    computes (PX4's lockstep does the same), so an overrun there would be a property of the
+    machine's load, not of the flight, and would make runs irreproducible. Solve times are
+    still measured.
     """
     from groundstation.control.accel_mpc import load_accel_mpc_config
     from groundstation.models.knode import load_model
@@ -259,6 +264,8 @@ def build_station_core(
 
     mpc_config = load_accel_mpc_config(config.mpc)
     mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
+    if not deadline:
+        mpc_config = dataclasses.replace(mpc_config, budget_s=3600.0)
     from groundstation.control.controllers import load_controller_config
 
     needs_model = load_controller_config(config.controller).model != "nominal"

@@ -1,0 +1,346 @@
+"""One run's log directory: :class:`RunLog` writes it, :func:`open_run` reads it back.
+
+Layout of ``<root>/<run-id>/`` (run id ``YYYYmmdd-HHMMSS-<kind>-<6 hex>``, UTC)::
+
+    manifest.json   configs, model hashes, git commit, versions, times (see .manifest)
+    run.tlog        every MAVLink packet sent and received (see .tlog)
+    run.mcap        mocap poses (CDR PoseStamped) and JSON channels (see .mcaplog)
+
+Crash safety: both logs are flushed to the OS on the first write at least
+``flush_interval_s`` (default 0.5 s) after the previous flush, by a background thread at
+the same period when nothing is written (so a record never waits longer than about one
+interval), on :meth:`RunLog.flush` and on close. A SIGKILL therefore loses at most the last
+interval; ``fsync=True`` adds a disk sync to each flush, which matters only for power loss.
+The manifest is written at open (``status: running``) and rewritten at close.
+
+``RunLog`` is thread-safe: one lock serialises the writers and the flusher, so a link
+thread may write packets while the control loop writes records.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+import secrets
+import threading
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from groundstation.logbook.errors import warning_reporter
+from groundstation.logbook.manifest import base_manifest, read_manifest, time_entry, write_manifest
+from groundstation.logbook.mcaplog import McapLogWriter, Record, read_mcap
+from groundstation.logbook.tlog import TlogWriter, read_tlog
+
+__all__ = ["KINDS", "RunLog", "RunReader", "make_run_id", "open_run"]
+
+#: What produced a run.
+KINDS = ("station", "emulator", "study", "test")
+TLOG_NAME, MCAP_NAME, MANIFEST_NAME = "run.tlog", "run.mcap", "manifest.json"
+_RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+
+
+def make_run_id(kind: str, now_unix_ns: int | None = None) -> str:
+    """``YYYYmmdd-HHMMSS-<kind>-<6 random hex>`` in UTC (ids sort by start time)."""
+    _check_kind(kind)
+    t = time.time_ns() if now_unix_ns is None else now_unix_ns
+    # Integer seconds: t / 1e9 in floats would round 09:30:05.9999999 up to 09:30:06.
+    stamp = dt.datetime.fromtimestamp(t // 10**9, tz=dt.UTC).strftime("%Y%m%d-%H%M%S")
+    return f"{stamp}-{kind}-{secrets.token_hex(3)}"
+
+
+class RunLog:
+    """Records one run into ``<root>/<run_id>/``. Use as a context manager (or open/close).
+
+    Nothing touches the disk before :meth:`open`; bad configs or missing model files fail
+    there before the directory is created. ``configs`` maps a name to TOML text, a
+    ``pathlib.Path`` of a TOML file, or a dict; ``models`` maps a name to a model file (or is
+    a list of files) whose sha256 is recorded; ``extra`` is any JSON-able dict.
+    """
+
+    def __init__(
+        self,
+        kind: str = "test",
+        *,
+        root: str | Path = "logs",
+        run_id: str | None = None,
+        configs: Mapping[str, str | Path | Mapping] | None = None,
+        models: Mapping[str, str | Path] | Iterable[str | Path] | None = None,
+        extra: Mapping[str, Any] | None = None,
+        command_line: list[str] | None = None,
+        repo_dir: str | Path | None = None,
+        flush_interval_s: float = 0.5,
+        background_flush: bool = True,
+        fsync: bool = False,
+        compression: str = "zstd",
+    ) -> None:
+        _check_kind(kind)
+        if run_id is not None and not _RUN_ID.match(run_id):
+            raise ValueError(f"run_id {run_id!r} must be a plain name (letters, digits, ._-)")
+        if not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        self.kind = kind
+        self.root = Path(root)
+        self.run_id = run_id
+        self._configs, self._models, self._repo_dir = configs, models, repo_dir
+        self._command_line = command_line
+        self.extra: dict[str, Any] = dict(extra or {})
+        """Free manifest entries; rewritten by :meth:`write_manifest` and at close."""
+        self.flush_interval_s = flush_interval_s
+        self.background_flush = background_flush
+        self.fsync = fsync
+        self.compression = compression
+        self.manifest: dict[str, Any] | None = None
+        self.dir: Path | None = None
+        self._tlog: TlogWriter | None = None
+        self._mcap: McapLogWriter | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        self._last_flush_s = 0.0
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def open(self) -> RunLog:
+        if self.dir is not None:
+            raise RuntimeError(f"RunLog {self.dir} is already open")
+        start_ns = time.time_ns()
+        run_id = self.run_id or make_run_id(self.kind, start_ns)
+        manifest = base_manifest(
+            run_id=run_id,
+            kind=self.kind,
+            start_unix_ns=start_ns,
+            configs=self._configs,
+            models=self._models,
+            extra=self.extra,
+            command_line=self._command_line,
+            repo_dir=self._repo_dir,
+            files={"tlog": TLOG_NAME, "mcap": MCAP_NAME},
+        )
+        run_dir = self.root / run_id
+        run_dir.mkdir(parents=True, exist_ok=False)  # never mix two runs
+        self.run_id, self.dir, self.manifest = run_id, run_dir, manifest
+        write_manifest(run_dir / MANIFEST_NAME, manifest)
+        self._tlog = TlogWriter(run_dir / TLOG_NAME, flush_interval_s=None, fsync=self.fsync).open()
+        self._mcap = McapLogWriter(
+            run_dir / MCAP_NAME,
+            compression=self.compression,
+            flush_interval_s=None,
+            fsync=self.fsync,
+        ).open()
+        self._last_flush_s = time.monotonic()
+        if self.background_flush:
+            self._stop.clear()
+            self._flusher = threading.Thread(
+                target=self._flush_loop, name=f"logbook-flush-{run_id}", daemon=True
+            )
+            self._flusher.start()
+        return self
+
+    def close(self, error: BaseException | None = None) -> None:
+        """Finish both logs and rewrite the manifest (``status`` closed, or the error)."""
+        if self._flusher is not None:
+            self._stop.set()
+            self._flusher.join()
+            self._flusher = None
+        with self._lock:
+            if self._mcap is None or self._tlog is None or self.manifest is None:
+                return
+            self._tlog.close()
+            self._mcap.close()
+            self.manifest.update(
+                status="closed" if error is None else f"error: {type(error).__name__}: {error}",
+                end_time=time_entry(time.time_ns()),
+                counts={
+                    "tlog_packets": self._tlog.packets_written,
+                    "tlog_signing_packets_refused": self._tlog.signing_packets_refused,
+                    "mcap_messages": dict(self._mcap.message_counts),
+                },
+                extra=self.extra,
+            )
+            write_manifest(self.dir / MANIFEST_NAME, self.manifest)
+            self._tlog = self._mcap = None
+
+    def __enter__(self) -> RunLog:
+        return self.open()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(exc)
+
+    @property
+    def tlog_path(self) -> Path:
+        return self._require_dir() / TLOG_NAME
+
+    @property
+    def mcap_path(self) -> Path:
+        return self._require_dir() / MCAP_NAME
+
+    @property
+    def manifest_path(self) -> Path:
+        return self._require_dir() / MANIFEST_NAME
+
+    def _require_dir(self) -> Path:
+        if self.dir is None:
+            raise RuntimeError("RunLog: open() first")
+        return self.dir
+
+    # -- flushing --------------------------------------------------------------------------
+
+    def _flush_locked(self) -> None:
+        self._tlog.flush()
+        self._mcap.flush()
+        self._last_flush_s = time.monotonic()
+
+    def _maybe_flush_locked(self) -> None:
+        if time.monotonic() - self._last_flush_s >= self.flush_interval_s:
+            self._flush_locked()
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(self.flush_interval_s / 2):
+            with self._lock:
+                if self._mcap is not None:
+                    self._maybe_flush_locked()
+
+    def flush(self) -> None:
+        """Close the open MCAP chunk and hand both logs to the OS now."""
+        with self._lock:
+            self._writers()
+            self._flush_locked()
+
+    def _writers(self) -> tuple[TlogWriter, McapLogWriter]:
+        if self._tlog is None or self._mcap is None:
+            raise RuntimeError("RunLog is not open")
+        return self._tlog, self._mcap
+
+    # -- writing ---------------------------------------------------------------------------
+
+    def write_mavlink(self, packet: bytes, t_unix_s: float | None = None) -> bool:
+        """Log one MAVLink packet (sent or received) to ``run.tlog``; see ``TlogWriter.write``.
+
+        Returns False for a SETUP_SIGNING packet, which is never written (it holds the key).
+        """
+        with self._lock:
+            tlog, _ = self._writers()
+            written = tlog.write(packet, t_unix_s)
+            self._maybe_flush_locked()
+            return written
+
+    def add_json_channel(self, topic: str, schema: Mapping[str, Any]) -> None:
+        """Declare a JSON channel (see ``McapLogWriter.add_json_channel``)."""
+        with self._lock:
+            self._writers()[1].add_json_channel(topic, schema)
+
+    def write_json(self, topic: str, t_ns: int, record: Any) -> None:
+        """Log a dict or dataclass on a JSON channel at ``t_ns`` (exact floats, NaN, inf)."""
+        with self._lock:
+            self._writers()[1].write_json(topic, t_ns, record)
+            self._maybe_flush_locked()
+
+    def write_pose(
+        self,
+        topic: str,
+        t_ns: int,
+        p_m,
+        q_wxyz,
+        frame_id: str = "world",
+        *,
+        stamp_ns: int | None = None,
+    ) -> None:
+        """Log a mocap pose as CDR ``PoseStamped`` (world ENU m; body -> world, wxyz)."""
+        with self._lock:
+            self._writers()[1].write_pose(topic, t_ns, p_m, q_wxyz, frame_id, stamp_ns=stamp_ns)
+            self._maybe_flush_locked()
+
+    def write_pose_cdr(self, topic: str, t_ns: int, payload: bytes) -> None:
+        """Log a CDR ``PoseStamped`` payload as received from the wire."""
+        with self._lock:
+            self._writers()[1].write_pose_cdr(topic, t_ns, payload)
+            self._maybe_flush_locked()
+
+    def write_manifest(self) -> None:
+        """Rewrite the manifest now (atomically), e.g. after changing :attr:`extra`."""
+        with self._lock:
+            if self.manifest is None:
+                raise RuntimeError("RunLog: open() first")
+            self.manifest["extra"] = self.extra
+            write_manifest(self.dir / MANIFEST_NAME, self.manifest)
+
+
+@dataclass
+class RunReader:
+    """A run directory read back: its manifest and every valid record, per topic.
+
+    ``records[topic]`` lists :class:`~groundstation.logbook.mcaplog.Record` s in log order
+    (``.log_time_ns``, ``.data``: a dict for JSON channels, a ``PoseStamped`` for poses).
+    ``problems`` lists what was damaged (each also warned as ``CorruptLogWarning``).
+    """
+
+    dir: Path
+    manifest: dict[str, Any]
+    records: dict[str, list[Record]]
+    """Per topic, in log order."""
+    ordered: list[Record] = field(default_factory=list)
+    """Every record across topics in the order written (the order to replay them in)."""
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def topics(self) -> list[str]:
+        return sorted(self.records)
+
+    def __getitem__(self, topic: str) -> list[Record]:
+        try:
+            return self.records[topic]
+        except KeyError:
+            raise KeyError(f"{self.dir}: no topic {topic!r}; topics: {self.topics}") from None
+
+    def tlog(self) -> list[tuple[float, Any]]:
+        """``(t_unix_s, pymavlink message)`` of every valid packet in ``run.tlog``."""
+        path = self.dir / _file_name(self.manifest, "tlog", TLOG_NAME)
+        if not path.exists():
+            warning_reporter(self.problems)(f"{path}: missing")
+            return []
+        return read_tlog(path, problems=self.problems)
+
+
+def _file_name(manifest: Mapping[str, Any], key: str, default: str) -> str:
+    """The log file name the manifest gives (a plain name in the run directory), or default."""
+    files = manifest.get("files")
+    name = files.get(key) if isinstance(files, Mapping) else None
+    return name if isinstance(name, str) and _RUN_ID.match(name) else default
+
+
+def open_run(run_dir: str | Path) -> RunReader:
+    """Read a run directory written by :class:`RunLog`, tolerating damaged files.
+
+    Raises ``FileNotFoundError`` only if ``run_dir`` is not a directory. A missing or
+    unreadable manifest or MCAP file is warned about and leaves ``manifest`` empty or no
+    records; the MCAP is read up to its last valid record. The tlog is read on demand
+    (:meth:`RunReader.tlog`).
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir} is not a run directory")
+    problems: list[str] = []
+    report = warning_reporter(problems)
+    try:
+        manifest = read_manifest(run_dir / MANIFEST_NAME)
+    except (OSError, ValueError) as e:
+        report(f"{run_dir / MANIFEST_NAME}: unreadable ({e}); using an empty manifest")
+        manifest = {}
+    mcap_path = run_dir / _file_name(manifest, "mcap", MCAP_NAME)
+    records: dict[str, list[Record]] = {}
+    ordered: list[Record] = []
+    if mcap_path.exists():
+        ordered = read_mcap(mcap_path, problems=problems)
+        for record in ordered:
+            records.setdefault(record.topic, []).append(record)
+    else:
+        report(f"{mcap_path}: missing; no records")
+    return RunReader(run_dir, manifest, records, ordered, problems)

@@ -1,0 +1,264 @@
+"""The station's subcommands: ``demo``, ``fly``, ``train --log``, ``replay``, ``study hil``,
+``bench station``. Parsing is in :mod:`groundstation.cli`; the loops in :mod:`.runner`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from firmware_sim.config import ConfigError
+from groundstation.station.app import (
+    first_payload_time_s,
+    free_port,
+    install_stop_handlers,
+    start_emulator,
+    station_config_for,
+    stop_process,
+    summarise,
+    wait_for_port_owner,
+)
+from groundstation.station.config import load_station_config
+from groundstation.station.core import build_station_core
+
+__all__ = ["cmd_demo", "cmd_fly", "cmd_replay", "cmd_study_hil", "cmd_train_log"]
+
+
+class _Fanout:
+    """Calls every sink's ``on_step``/``on_packet``; a failing sink never stops the loop."""
+
+    def __init__(self, *sinks) -> None:
+        self.sinks = [s for s in sinks if s is not None]
+        self.errors = 0
+
+    def on_step(self, inp, rec, timing=None) -> None:
+        for s in self.sinks:
+            try:
+                s.on_step(inp, rec, timing)
+            except Exception as exc:  # logging must never stop the loop
+                self.errors += 1
+                if self.errors == 1:
+                    print(f"groundstation: a log/dashboard sink failed: {exc!r}", file=sys.stderr)
+
+    def on_packet(self, packet: bytes) -> None:
+        for s in self.sinks:
+            f = getattr(s, "on_packet", None)
+            if f is not None:
+                f(packet)
+
+
+def _dashboard(args, station):
+    """The live dashboard, or None (``--headless``, or viser missing: said once)."""
+    if getattr(args, "headless", True):
+        return None
+    try:
+        from groundstation.dashboard.station import StationDashboard
+    except ImportError as exc:
+        print(f"groundstation: dashboard unavailable ({exc}); flying headless", file=sys.stderr)
+        return None
+    dash = StationDashboard(station, host=args.host, port=args.port)
+    dash.start()
+    print(f"dashboard: http://{args.host}:{dash.port}")
+    return dash
+
+
+def _fly_wire(args, cfg, *, lockstep: bool, emulator_cfg=None, scenario: str = ""):
+    """Fly ``cfg`` against a running emulator with logging (and the dashboard)."""
+    from groundstation.station.recording import StationRecorder, open_station_log
+    from groundstation.station.runner import fly_over_wire
+
+    online_sync = lockstep
+    station = build_station_core(cfg, online_synchronous=online_sync, deadline=not lockstep)
+    runlog = open_station_log(
+        cfg,
+        root=args.log_dir,
+        lockstep=lockstep,
+        online_synchronous=online_sync,
+        emulator_config=emulator_cfg,
+        command_line=sys.argv,
+        extra={"scenario": scenario},
+    )
+    dash = None
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    try:
+        dash = _dashboard(args, station)
+        sinks = _Fanout(StationRecorder(runlog, cfg.mocap_body), dash)
+        flight = fly_over_wire(
+            station,
+            lockstep=lockstep,
+            stop=stop,
+            on_step=sinks.on_step,
+            on_packet=sinks.on_packet,
+            command_source=dash.pop_command if dash is not None else None,
+        )
+    finally:
+        station.controller.close()
+        if dash is not None:
+            dash.stop()
+        runlog.close()
+    summary = summarise(
+        station,
+        flight.records,
+        flight.inputs,
+        flight.latencies_s(),
+        flight.deadline_misses,
+        flight.landed,
+        first_payload_time_s(scenario),
+    )
+    return station, flight, summary, runlog.dir
+
+
+def cmd_fly(args) -> int:
+    """Fly a running emulator (``firmware-sim``)."""
+    cfg = station_config_for(
+        load_station_config(args.config),
+        controller=args.controller,
+        trajectory=args.trajectory,
+        duration_s=args.duration,
+    )
+    if args.mavlink:
+        cfg = dataclasses.replace(cfg, mavlink=args.mavlink)
+    if args.zenoh:
+        cfg = dataclasses.replace(cfg, zenoh=args.zenoh)
+    _, _, summary, log_dir = _fly_wire(args, cfg, lockstep=args.lockstep)
+    print(summary.text())
+    print(f"log                   {log_dir}")
+    return 0 if summary.landed else 1
+
+
+def cmd_demo(args) -> int:
+    """The paper's experiment in SITL: emulator + station + dashboard, one command."""
+    from firmware_sim.emulator import load_emulator_config
+
+    scenario = "payload_2g"
+    zport, mport = free_port(), free_port(__import__("socket").SOCK_DGRAM)
+    cfg = station_config_for(
+        load_station_config("default"),
+        controller=args.controller,
+        duration_s=args.duration,
+        zenoh_port=zport,
+        mavlink_port=mport,
+    )
+    Path(args.log_dir).mkdir(parents=True, exist_ok=True)
+    emu_log = Path(args.log_dir) / f"emulator-{time.strftime('%Y%m%d-%H%M%S')}.log"
+    print(
+        f"L1-KNODE-MPC SITL demo: {cfg.controller} flies a 1 m circle at 0.4 m/s; a 2 g slung "
+        f"payload attaches at 18.5 s ({'lockstep' if args.lockstep else 'realtime'}). "
+        "Ctrl-C lands and stops."
+    )
+    proc = start_emulator(mport, zport, scenario=scenario, lockstep=args.lockstep, log_path=emu_log)
+    try:
+        wait_for_port_owner(proc)
+        emu_cfg = dataclasses.replace(load_emulator_config("default"), scenario=scenario)
+        _, _, summary, log_dir = _fly_wire(
+            args, cfg, lockstep=args.lockstep, emulator_cfg=emu_cfg, scenario=scenario
+        )
+    finally:
+        stop_process(proc)
+    print(summary.text())
+    print(f"log                   {log_dir} (emulator: {emu_log})")
+    return 0 if summary.landed else 1
+
+
+def cmd_train_log(args) -> int:
+    """Train the ground station's KNODE from a recorded station run."""
+    from groundstation.logbook.run import open_run
+    from groundstation.models.knode import save_model
+    from groundstation.station.recording import STEP_TOPIC
+    from groundstation.station.training import flight_data_from_steps, train_gs_knode
+
+    reader = open_run(args.log)
+    steps = [r.data for r in reader.records.get(STEP_TOPIC, [])]
+    extra = reader.manifest.get("extra") or {}
+    period = float((extra.get("station_config") or {}).get("period_s", 0.01))
+    rows = [
+        s for s in steps if s["phase"] == "track" and s["controller"] is not None
+        and s["setpoint_mps2"] is not None
+    ]  # fmt: skip
+    if args.trajectory_only:
+        start = _track_start(extra)
+        rows = [s for s in rows if s["mission_t_s"] >= start]
+    if not rows:
+        raise ConfigError(f"{args.log}: no tracking steps to train on")
+    data = flight_data_from_steps(
+        [s["t_s"] for s in rows],
+        np.array([s["p_m"] for s in rows], dtype=float),
+        np.array([s["v_mps"] for s in rows], dtype=float),
+        np.array([s["setpoint_mps2"] for s in rows], dtype=float),
+        period,
+    )
+    model, report = train_gs_knode(
+        data,
+        args.training_config,
+        collection={"log": str(args.log), "run_id": Path(args.log).name, "samples": len(data)},
+    )
+    print(f"{len(data)} samples ({len(data) * period:.1f} s) from {args.log}")
+    print(report.table())
+    save_model(model, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _track_start(extra: dict) -> float:
+    m = (extra.get("station_config") or {}).get("mission") or {}
+    return float(m.get("takeoff_s", 0.0)) + float(m.get("settle_s", 0.0))
+
+
+def cmd_replay(args) -> int:
+    from groundstation.station.replay import ReplayError, replay_run
+
+    dash = None
+    on_step = None
+    if args.dashboard:
+        from groundstation.dashboard.station import replay_dashboard
+
+        on_step = None
+        dash = replay_dashboard
+    try:
+        result = replay_run(args.log, check=args.check, on_step=on_step)
+    except ReplayError as exc:
+        print(f"groundstation replay: {exc}", file=sys.stderr)
+        return 2
+    for p in result.problems:
+        print(f"warning: {p}", file=sys.stderr)
+    if dash is not None:
+        dash(args.log, result, host=args.host, port=args.port)
+    if args.check:
+        if result.divergences:
+            print(
+                f"DIVERGED at {len(result.divergences)} of {result.steps} steps; first: "
+                f"{result.first.text()}"
+            )
+            return 1
+        print(f"OK: {result.steps} steps replayed, every setpoint equal to within 1e-9")
+    else:
+        print(f"{result.steps} steps replayed")
+    return 0
+
+
+def cmd_study_hil(args) -> int:
+    from groundstation.experiments.hil import run_hil_study
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
+    t0 = time.perf_counter()
+    summary = run_hil_study(
+        args.out, config=args.config, runs=args.runs, quick=args.quick, jobs=args.jobs
+    )
+    for exp, body in summary["experiments"].items():
+        print(f"{exp}:")
+        for c, v in body["controllers"].items():
+            print(
+                f"  {c:<22} median RMSE {v['median_rmse_m']:.4f} m, IQR {v['iqr_rmse_m']:.4f}, "
+                f"horizontal {v['mean_horizontal_rmse_m']:.4f}, recovery "
+                f"{v['median_height_recovery_s']:.2f} s"
+            )
+    print(f"{time.perf_counter() - t0:.0f} s; wrote {args.out}")
+    print(json.dumps({e: b["comparisons"] for e, b in summary["experiments"].items()}, indent=2))
+    return 0

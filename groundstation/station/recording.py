@@ -1,0 +1,230 @@
+"""What a station run logs, and how its records turn back into the core's inputs.
+
+Channels of ``run.mcap`` (JSON unless said otherwise; log time = station clock in ns):
+
+``/station/inputs``
+    Each step's :class:`~groundstation.station.core.StationInputs`, exactly (floats round-trip
+    bit for bit): what replay re-feeds to the core.
+``/station/step``
+    Each step's :class:`~groundstation.station.core.StepRecord`: phase, mission time, the
+    setpoint sent, the state estimate, the reference, and the controller's internals (σ̂, ẑ,
+    ``u_L1``, the MPC's first input and predicted horizon, solve time, status, fallback),
+    plus the loop timing (latency, step wall time).
+``/mocap/<body>/pose``
+    The poses the station used, CDR ``geometry_msgs/msg/PoseStamped`` (Foxglove's 3D panel).
+
+``run.tlog`` holds every MAVLink packet sent and received. The manifest's ``extra`` holds
+the station config (``station_config``), whether the loop was lockstep, and whether online
+learning was synchronous; the KNODE model file is copied into the run directory
+(``knode_model.json``) and its sha256 recorded, so the run directory alone is enough to
+replay the flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.station.config import StationConfig
+from groundstation.station.core import ImuSample, PoseSample, StationInputs, StepRecord
+
+__all__ = [
+    "INPUTS_TOPIC",
+    "MODEL_FILE",
+    "STEP_TOPIC",
+    "StationRecorder",
+    "inputs_from_json",
+    "inputs_to_json",
+    "open_station_log",
+    "step_to_json",
+]
+
+INPUTS_TOPIC = "/station/inputs"
+STEP_TOPIC = "/station/step"
+MODEL_FILE = "knode_model.json"
+
+
+def _ns(t_s: float) -> int:
+    return round(t_s * 1e9)
+
+
+def inputs_to_json(inp: StationInputs) -> dict[str, Any]:
+    pose = None
+    if inp.pose is not None:
+        pose = {"stamp_s": inp.pose.stamp_s, "p_m": inp.pose.p_m, "q_wxyz": inp.pose.q_wxyz}
+    imu = None
+    if inp.imu is not None:
+        imu = {
+            "stamp_s": inp.imu.stamp_s,
+            "specific_force_body_mps2": inp.imu.specific_force_body_mps2,
+            "gyro_body_radps": inp.imu.gyro_body_radps,
+        }
+    return {
+        "t_s": inp.t_s,
+        "pose": pose,
+        "pose_arrival_s": inp.pose_arrival_s,
+        "imu": imu,
+        "command": inp.command,
+    }
+
+
+def inputs_from_json(d: dict[str, Any]) -> StationInputs:
+    pose = d.get("pose")
+    imu = d.get("imu")
+    return StationInputs(
+        t_s=float(d["t_s"]),
+        pose=None
+        if pose is None
+        else PoseSample(
+            float(pose["stamp_s"]),
+            np.asarray(pose["p_m"], dtype=float),
+            np.asarray(pose["q_wxyz"], dtype=float),
+        ),
+        pose_arrival_s=d.get("pose_arrival_s"),
+        imu=None
+        if imu is None
+        else ImuSample(
+            float(imu["stamp_s"]),
+            np.asarray(imu["specific_force_body_mps2"], dtype=float),
+            np.asarray(imu["gyro_body_radps"], dtype=float),
+        ),
+        command=d.get("command"),
+    )
+
+
+def step_to_json(rec: StepRecord, timing=None) -> dict[str, Any]:
+    cmd = rec.command
+    out: dict[str, Any] = {
+        "t_s": rec.t_s,
+        "phase": rec.phase,
+        "mission_t_s": rec.mission_t_s,
+        "setpoint_mps2": rec.setpoint_mps2,
+        "action": rec.action,
+        "p_m": rec.p_m,
+        "v_mps": rec.v_mps,
+        "q_wxyz": rec.q_wxyz,
+        "p_ref_m": rec.p_ref_m,
+        "v_ref_mps": rec.v_ref_mps,
+        "a_ref_mps2": rec.a_ref_mps2,
+        "mocap_age_s": rec.mocap_age_s,
+        "mocap_gaps": rec.mocap_gaps,
+        "controller": None,
+        "latency_s": None if timing is None else timing.latency_s,
+        "step_wall_s": None if timing is None else timing.step_wall_s,
+    }
+    if cmd is not None:
+        out["controller"] = {
+            "accel_mps2": cmd.accel_mps2,
+            "mpc_u0_mps2": cmd.mpc_u0_mps2,
+            "sigma_hat_mps2": cmd.sigma_hat_mps2,
+            "z_hat_mps": cmd.z_hat_mps,
+            "u_l1_mps2": cmd.u_l1_mps2,
+            "x_plan": cmd.x_plan,
+            "solve_time_s": cmd.solve_time_s,
+            "solver_status": cmd.solver_status,
+            "fallback": cmd.fallback,
+            "model_version": cmd.model_version,
+        }
+    return out
+
+
+_VEC3 = {"type": "array", "items": {"type": ["number", "string"]}, "minItems": 3, "maxItems": 3}
+_NUM = {"type": ["number", "string", "null"]}
+
+
+def _schema(title: str, props: dict[str, Any]) -> dict[str, Any]:
+    return {"title": title, "type": "object", "properties": props}
+
+
+INPUTS_SCHEMA = _schema(
+    "groundstation StationInputs",
+    {
+        "t_s": _NUM,
+        "pose": {"type": ["object", "null"]},
+        "pose_arrival_s": _NUM,
+        "imu": {"type": ["object", "null"]},
+        "command": {"type": ["string", "null"]},
+    },
+)
+STEP_SCHEMA = _schema(
+    "groundstation StepRecord",
+    {
+        "t_s": _NUM,
+        "phase": {"type": "string"},
+        "mission_t_s": _NUM,
+        "setpoint_mps2": {"type": ["array", "null"]},
+        "action": {"type": ["string", "null"]},
+        "p_m": _VEC3,
+        "v_mps": _VEC3,
+        "q_wxyz": {"type": "array"},
+        "p_ref_m": _VEC3,
+        "v_ref_mps": _VEC3,
+        "a_ref_mps2": _VEC3,
+        "mocap_age_s": _NUM,
+        "mocap_gaps": {"type": "integer"},
+        "controller": {"type": ["object", "null"]},
+        "latency_s": _NUM,
+        "step_wall_s": _NUM,
+    },
+)
+
+
+class StationRecorder:
+    """Writes a station run into an open :class:`~groundstation.logbook.run.RunLog`."""
+
+    def __init__(self, runlog, body: str = "cf1") -> None:
+        self.log = runlog
+        self.pose_topic = f"/mocap/{body}/pose"
+        runlog.add_json_channel(INPUTS_TOPIC, INPUTS_SCHEMA)
+        runlog.add_json_channel(STEP_TOPIC, STEP_SCHEMA)
+
+    def on_packet(self, packet: bytes) -> None:
+        self.log.write_mavlink(packet)
+
+    def on_step(self, inp: StationInputs, rec: StepRecord, timing=None) -> None:
+        t_ns = _ns(inp.t_s)
+        if inp.pose is not None:
+            self.log.write_pose(
+                self.pose_topic, t_ns, inp.pose.p_m, inp.pose.q_wxyz, stamp_ns=_ns(inp.pose.stamp_s)
+            )
+        self.log.write_json(INPUTS_TOPIC, t_ns, inputs_to_json(inp))
+        self.log.write_json(STEP_TOPIC, t_ns, step_to_json(rec, timing))
+
+
+def open_station_log(
+    config: StationConfig,
+    *,
+    root: str | Path = "logs",
+    lockstep: bool,
+    online_synchronous: bool,
+    emulator_config=None,
+    command_line: list[str] | None = None,
+    extra: dict | None = None,
+):
+    """Open a ``RunLog`` for a station run with everything replay needs in its manifest."""
+    from groundstation.logbook.run import RunLog
+
+    model = config.model_path()
+    configs: dict[str, Any] = {"station": dataclasses.asdict(config)}
+    if emulator_config is not None:
+        configs["emulator"] = dataclasses.asdict(emulator_config)
+    runlog = RunLog(
+        "station",
+        root=root,
+        configs=configs,
+        models={"knode": model} if model.is_file() else None,
+        extra={
+            "station_config": dataclasses.asdict(config),
+            "lockstep": lockstep,
+            "online_synchronous": online_synchronous,
+            **(extra or {}),
+        },
+        command_line=command_line,
+    ).open()
+    if model.is_file():
+        shutil.copyfile(model, runlog.dir / MODEL_FILE)
+    return runlog
