@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench replay-logs clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed"'
@@ -27,6 +27,11 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/groundstation bench plant
+
+# Regenerate the recorded flights that tests/test_replay.py replays (accepting a change in
+# control behaviour means running this and committing tests/data/replay).
+replay-logs: $(STAMP)
+	$(PY) -m groundstation.station.testlogs tests/data/replay
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

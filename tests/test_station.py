@@ -113,13 +113,13 @@ def test_mission_is_continuous_and_starts_and_ends_the_climb_at_rest():
     traj = load_trajectory("circle_1m_0p4mps")
     m = Mission(traj, (0.2, -0.1, 0.0), takeoff_s=3.0, settle_s=1.0, duration_s=10.0)
     t = np.arange(0, m.end_s, 0.001)
-    p, v, a = m.sample(t)
+    p, v, _a = m.sample(t)
     assert np.max(np.abs(np.diff(p, axis=0))) < 1e-3
     assert np.max(np.abs(np.diff(v, axis=0))) < 1e-2
     np.testing.assert_allclose(p[0], [0.2, -0.1, 0.0])
     np.testing.assert_allclose(v[0], 0.0, atol=1e-12)
     goal = traj.flat(0.0).position_m
-    p3, v3, a3 = m.sample([3.0])
+    p3, v3, _a3 = m.sample([3.0])
     np.testing.assert_allclose(p3[0], goal, atol=1e-12)
     np.testing.assert_allclose(v3[0], 0.0, atol=1e-12)
     # The climb's velocity integrates to its displacement (quintic closed form).
@@ -172,7 +172,7 @@ def test_core_holds_on_stale_mocap_lands_and_resumes_only_on_command():
     for k in range(1, 10):
         core.step(StationInputs(t + k * 0.01))
     t += 0.1
-    for k in range(20):
+    for _ in range(20):
         t += 0.01
         rec = core.step(StationInputs(t, PoseSample(t, np.array([0, 0, 0.0]), q)))
         assert rec.phase == "hold"

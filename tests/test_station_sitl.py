@@ -1,4 +1,4 @@
-"""Emulator and station as separate processes over loopback: MAVLink + Zenoh, lockstep and realtime."""
+"""Emulator and station as separate processes on loopback (MAVLink + Zenoh), lockstep, realtime."""
 
 from __future__ import annotations
 

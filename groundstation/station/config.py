@@ -84,23 +84,38 @@ def load_station_config(name_or_path: str | Path = "default") -> StationConfig:
     return load_toml(find_config(name_or_path, "station"), StationConfig)
 
 
-def station_config_from_dict(data: dict) -> StationConfig:
-    """Rebuild a :class:`StationConfig` from ``dataclasses.asdict`` output (a log manifest)."""
+def dataclass_from_dict(cls, data: dict):
+    """Rebuild a (pydantic) config dataclass from ``dataclasses.asdict`` output, e.g. a log
+    manifest's: nested dataclasses recursively, JSON lists back to tuples where the field is
+    a tuple; unknown keys are refused."""
     import typing
 
-    def build(cls, d):
-        hints = typing.get_type_hints(cls)
-        kw = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            value, tp = d[f.name], hints[f.name]
-            if dataclasses.is_dataclass(tp) and isinstance(value, dict):
-                value = build(tp, value)
-            kw[f.name] = value
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
-        return cls(**kw)
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, tp = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            value = dataclass_from_dict(tp, value)
+        elif isinstance(value, list) and _is_tuple_type(tp):
+            value = tuple(value)
+        kw[f.name] = value
+    return cls(**kw)
 
-    return build(StationConfig, data)
+
+def _is_tuple_type(tp) -> bool:
+    import typing
+
+    if typing.get_origin(tp) is tuple:
+        return True
+    return any(typing.get_origin(a) is tuple for a in typing.get_args(tp))
+
+
+def station_config_from_dict(data: dict) -> StationConfig:
+    """Rebuild a :class:`StationConfig` from ``dataclasses.asdict`` output (a log manifest)."""
+    return dataclass_from_dict(StationConfig, data)

@@ -65,11 +65,13 @@ def fly_in_process(
     *,
     max_duration_s: float | None = None,
     on_step=None,
+    drop_pose=None,
 ) -> SitlFlight:
     """Fly ``station`` against an emulator core built from ``emulator`` until the mission
     ends (or ``max_duration_s`` of simulation time); the vehicle then lands.
 
     ``on_step(inputs, record)`` is called after each station step (logbook, dashboard).
+    ``drop_pose(stamp_s) -> bool`` loses poses on the way to the station (a mocap outage).
     """
     if abs(emulator.control_period_s - station.config.period_s) > 1e-12:
         raise ValueError(
@@ -90,6 +92,8 @@ def fly_in_process(
         t = core.t_s
         ready = mocap.ready(t)
         pose = None
+        if drop_pose is not None:
+            ready = [s for s in ready if not drop_pose(s.stamp_s)]
         if ready:
             s = ready[-1]
             pose = PoseSample(s.stamp_s, s.position_world_m, s.q_wxyz)

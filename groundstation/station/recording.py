@@ -204,6 +204,7 @@ def open_station_log(
     emulator_config=None,
     command_line: list[str] | None = None,
     extra: dict | None = None,
+    run_id: str | None = None,
 ):
     """Open a ``RunLog`` for a station run with everything replay needs in its manifest."""
     from groundstation.logbook.run import RunLog
@@ -224,6 +225,7 @@ def open_station_log(
             **(extra or {}),
         },
         command_line=command_line,
+        run_id=run_id,
     ).open()
     if model.is_file():
         shutil.copyfile(model, runlog.dir / MODEL_FILE)
