@@ -135,7 +135,24 @@ def build_parser() -> argparse.ArgumentParser:
     solver.add_argument("--duration", type=_positive_float, default=15.0)
     solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
     solver.set_defaults(func=_cmd_bench_solver)
+    station = bench_sub.add_parser(
+        "station", help="mocap -> setpoint latency of the live loop against a realtime emulator"
+    )
+    station.add_argument("--json", default=None)
+    station.add_argument("--duration", type=_positive_float, default=60.0, help="trajectory s")
+    station.add_argument("--controller", default="l1_knode_mpc_int")
+    station.set_defaults(func=_cmd_bench_station)
     return parser
+
+
+def _cmd_bench_station(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from bench.station import run
+
+    print(
+        json.dumps(run(args.json, duration_s=args.duration, controller=args.controller), indent=2)
+    )
+    return 0
 
 
 def _station_io_args(p: argparse.ArgumentParser) -> None:

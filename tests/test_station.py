@@ -199,3 +199,32 @@ def test_in_process_lockstep_flight_tracks_the_circle(controller):
     assert all(r.command.fallback == "none" for r, _ in rows)
     sp = np.array([r.setpoint_mps2 for r, _ in rows])
     assert np.all(np.isfinite(sp))
+
+
+def test_mission_table_agrees_with_direct_evaluation():
+    from groundstation.station.mission import MissionTable
+
+    m = Mission(load_trajectory("lemniscate_3m_1mps"), (0.0, 0.0, 0.0), 2.0, 1.0, 10.0)
+    table = MissionTable(m, 0.01)
+    taus = 0.01 * np.arange(0, 1400, 7) + 0.0  # on the grid, past the end too
+    for a, b in zip(table.sample(taus), m.sample(taus), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    off = np.array([0.123456, 5.5555])
+    for a, b in zip(table.sample(off), m.sample(off), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_hold_nobody_resumes_ends_in_a_landing():
+    cfg = _short_config("l1_mpc")
+    cfg = dataclasses.replace(cfg, watchdog=dataclasses.replace(cfg.watchdog, hold_timeout_s=1.0))
+    core = build_station_core(cfg)
+    q = np.array([1.0, 0, 0, 0])
+    t = 0.0
+    for k in range(300):
+        t = k * 0.01
+        cmd = "hold" if k == 20 else None
+        rec = core.step(StationInputs(t, PoseSample(t, np.zeros(3), q), command=cmd))
+        if rec.action == "land":
+            break
+    assert rec.phase == "land"
+    assert t == pytest.approx(0.2 + 1.0, abs=0.011)

@@ -69,6 +69,9 @@ def _dashboard(args, station):
 
 def _fly_wire(args, cfg, *, lockstep: bool, emulator_cfg=None, scenario: str = ""):
     """Fly ``cfg`` against a running emulator with logging (and the dashboard)."""
+    import logging
+
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(name)s: %(message)s")
     from groundstation.station.recording import StationRecorder, open_station_log
     from groundstation.station.runner import fly_over_wire
 

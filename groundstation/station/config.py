@@ -49,6 +49,8 @@ class WatchdogConfig:
     """Mocap age at which the station stops tracking and commands hover, s."""
     land_after_s: PositiveFloat = 0.5
     """Stale for this long: land (the mission resumes only on an explicit command), s."""
+    hold_timeout_s: PositiveFloat = 10.0
+    """Holding this long (mocap back, but no ``resume`` command came): land, s."""
 
 
 @dataclass(config=STRICT)

@@ -16,7 +16,8 @@ Phases:
     the setpoint is zero acceleration (level, hover thrust: the firmware's own hover); once
     it is fresh again the controller holds the position where the hold began. After
     ``land_after_s`` of staleness the station asks the vehicle to land. Tracking resumes
-    only on an explicit ``resume`` command.
+    only on an explicit ``resume`` command; a hold with no command for ``hold_timeout_s``
+    lands (nobody is there to resume it).
 ``land``
     The station has asked the vehicle to land and sends no more setpoints.
 ``done``
@@ -33,7 +34,7 @@ import numpy as np
 from groundstation.station.config import StationConfig
 from groundstation.station.controllers import AccelCommand, AccelController
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
-from groundstation.station.mission import Mission
+from groundstation.station.mission import Mission, MissionTable
 from groundstation.station.watchdog import MocapWatchdog
 
 __all__ = [
@@ -130,6 +131,7 @@ class StationCore:
         self._hold_at: np.ndarray | None = None
         self._last_setpoint = np.zeros(3)
         self._landing_requested = False
+        self._hold_since_s = 0.0
         self.steps = 0
 
     # ---- helpers
@@ -140,7 +142,7 @@ class StationCore:
         if self._hold_at is not None:
             p = np.tile(self._hold_at, (n + 1, 1))
             return p, np.zeros((n + 1, 3)), np.zeros((n, 3))
-        p, v, a = self.mission.sample(taus)
+        p, v, a = self._table.sample(taus)
         return p, v, a[:n]
 
     def _accel_for_estimator(self, inp: StationInputs, q_wxyz: np.ndarray) -> np.ndarray:
@@ -168,6 +170,7 @@ class StationCore:
                 self.mission = Mission(
                     m.trajectory, tuple(pose.p_m), m.takeoff_s, m.settle_s, m.duration_s
                 )
+                self._table = MissionTable(self.mission, self.config.period_s)
         stale = self.watchdog.stale(t)
         action = None
 
@@ -176,6 +179,8 @@ class StationCore:
         if self.phase == "track" and stale:
             self._enter_hold()
         if self.phase == "hold" and stale and self.watchdog.should_land(t):
+            self.phase = "land"
+        if self.phase == "hold" and t - self._hold_since_s >= self.config.watchdog.hold_timeout_s:
             self.phase = "land"
         if self.phase == "land" and not self._landing_requested:
             self._landing_requested = True
@@ -220,6 +225,7 @@ class StationCore:
 
     def _enter_hold(self) -> None:
         self.phase = "hold"
+        self._hold_since_s = self._last_t_s
         self._hold_at = None if self._pose is None else np.array(self._pose.p_m)
 
     def _apply_command(self, command: str) -> None:

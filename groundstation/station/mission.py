@@ -79,3 +79,27 @@ class Mission:
                 v[climb] = (ds / self.takeoff_s)[:, None] * delta
                 a[climb] = (dds / self.takeoff_s**2)[:, None] * delta
         return p, v, a
+
+
+class MissionTable:
+    """:meth:`Mission.sample` tabulated on a grid of ``step_s`` (the control period).
+
+    The MPC asks for the reference at ``τ + k dt`` every step; with ``τ`` and ``dt`` whole
+    multiples of the period those instants are grid points, so a lookup replaces evaluating
+    the trajectory 21 times a step (a third of a millisecond). Off-grid or out-of-range
+    instants are evaluated directly.
+    """
+
+    def __init__(self, mission: Mission, step_s: float, margin_s: float = 2.0) -> None:
+        self.mission = mission
+        self.step_s = step_s
+        n = int(np.ceil((mission.end_s + margin_s) / step_s)) + 1
+        self._p, self._v, self._a = mission.sample(step_s * np.arange(n))
+
+    def sample(self, tau_s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tau = np.atleast_1d(np.asarray(tau_s, dtype=float))
+        idx = tau / self.step_s
+        k = np.rint(idx).astype(int)
+        if np.all(np.abs(idx - k) < 1e-6) and k.min() >= 0 and k.max() < len(self._p):
+            return self._p[k], self._v[k], self._a[k]
+        return self.mission.sample(tau)

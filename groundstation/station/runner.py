@@ -143,6 +143,11 @@ def fly_over_wire(
             w0 = time.perf_counter()
             rec = station.step(inp)
             step_wall = time.perf_counter() - w0
+            if flight.records and rec.phase != flight.records[-1].phase:
+                log.warning(
+                    "t=%.2f s: %s -> %s (mocap age %.0f ms)",
+                    t_now, flight.records[-1].phase, rec.phase, 1e3 * rec.mocap_age_s,
+                )  # fmt: skip
             if rec.setpoint_mps2 is not None:
                 if not engaged:
                     link.arm()

@@ -1,0 +1,101 @@
+"""``groundstation bench station``: the live loop's timing against a realtime emulator.
+
+The emulator (``firmware-sim``) runs as its own process, as in use; the station flies the
+paper's experiment (1 m circle at 0.4 m/s, 2 g payload at 18.5 s) in realtime for
+``duration_s`` of trajectory with L1-KNODE-MPC-Int, logging as always. Reported: the
+mocap → setpoint latency (arrival of the pose in the Zenoh callback to the setpoint
+leaving the socket) median, p90, p99 and max, the core's step time, and the deadline misses
+(latency above one control period, 10 ms). Goals (issue 7): median ≤ 1 ms, p99 ≤ 3 ms, no
+miss over 60 s. The machine is shared and has 2 cores: the emulator takes one of them.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import socket
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def run(
+    json_path: str | None = None,
+    duration_s: float = 60.0,
+    controller: str = "l1_knode_mpc_int",
+    dashboard: bool = False,
+) -> dict:
+    from groundstation.station.app import (
+        free_port,
+        start_emulator,
+        station_config_for,
+        stop_process,
+        wait_for_port_owner,
+    )
+    from groundstation.station.config import load_station_config
+    from groundstation.station.core import build_station_core
+    from groundstation.station.recording import StationRecorder, open_station_log
+    from groundstation.station.runner import fly_over_wire
+
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    cfg = station_config_for(
+        load_station_config(),
+        controller=controller,
+        duration_s=duration_s,
+        zenoh_port=zport,
+        mavlink_port=mport,
+    )
+    proc = start_emulator(mport, zport, scenario="payload_2g")
+    dash = None
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            wait_for_port_owner(proc)
+            station = build_station_core(cfg, online_synchronous=False)
+            log = open_station_log(cfg, root=tmp, lockstep=False, online_synchronous=False)
+            rec = StationRecorder(log, cfg.mocap_body)
+            sinks = [rec.on_step]
+            if dashboard:
+                from groundstation.dashboard.station import StationDashboard
+
+                dash = StationDashboard(station, port=free_port())
+                dash.start()
+                sinks.append(dash.on_step)
+
+            def on_step(inp, r, timing):
+                for s in sinks:
+                    s(inp, r, timing)
+
+            flight = fly_over_wire(
+                station, lockstep=False, on_step=on_step, on_packet=rec.on_packet
+            )
+            log.close()
+        finally:
+            if dash is not None:
+                dash.stop()
+            stop_process(proc)
+    lat = flight.latencies_s() * 1e3
+    step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
+    track = [r.command.solve_time_s for r in flight.records if r.command is not None]
+    result = {
+        "date": dt.date.today().isoformat(),
+        "controller": controller,
+        "duration_s": duration_s,
+        "dashboard": dashboard,
+        "steps": len(flight.records),
+        "latency_median_ms": float(np.median(lat)),
+        "latency_p90_ms": float(np.percentile(lat, 90)),
+        "latency_p99_ms": float(np.percentile(lat, 99)),
+        "latency_max_ms": float(np.max(lat)),
+        "step_median_ms": float(np.median(step)),
+        "solve_median_ms": 1e3 * float(np.median(track)),
+        "deadline_misses": flight.deadline_misses,
+        "landed": flight.landed,
+    }
+    if json_path:
+        Path(json_path).write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=2))
