@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="trajectory seconds after take-off and settling (default: 25)",
     )  # fmt: skip
     demo.add_argument("--controller", default="l1_knode_mpc_int")
+    demo.add_argument(
+        "--scenario", default="payload_2g", help="emulator scenario (configs/scenarios; 'none')"
+    )
     demo.add_argument("--lockstep", action="store_true", help="as fast as the machine allows")
     _station_io_args(demo)
     demo.set_defaults(func=_station("cmd_demo"))

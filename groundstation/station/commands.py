@@ -139,7 +139,7 @@ def cmd_demo(args) -> int:
     """The paper's experiment in SITL: emulator + station + dashboard, one command."""
     from firmware_sim.emulator import load_emulator_config
 
-    scenario = "payload_2g"
+    scenario = "" if args.scenario in ("", "none") else args.scenario
     zport, mport = free_port(), free_port(__import__("socket").SOCK_DGRAM)
     cfg = station_config_for(
         load_station_config("default"),
@@ -150,10 +150,11 @@ def cmd_demo(args) -> int:
     )
     Path(args.log_dir).mkdir(parents=True, exist_ok=True)
     emu_log = Path(args.log_dir) / f"emulator-{time.strftime('%Y%m%d-%H%M%S')}.log"
+    attach = first_payload_time_s(scenario)
+    payload = f"; scenario {scenario}" + (f", payload at {attach:g} s" if attach else "")
     print(
-        f"L1-KNODE-MPC SITL demo: {cfg.controller} flies a 1 m circle at 0.4 m/s; a 2 g slung "
-        f"payload attaches at 18.5 s ({'lockstep' if args.lockstep else 'realtime'}). "
-        "Ctrl-C lands and stops."
+        f"L1-KNODE-MPC SITL demo: {cfg.controller} flies {cfg.mission.trajectory}{payload} "
+        f"({'lockstep' if args.lockstep else 'realtime'}). Ctrl-C lands and stops."
     )
     proc = start_emulator(mport, zport, scenario=scenario, lockstep=args.lockstep, log_path=emu_log)
     try:
