@@ -36,6 +36,18 @@ __all__ = ["OFFBOARD_MAIN_MODE", "MavlinkClient"]
 OFFBOARD_MAIN_MODE = 6
 """PX4 custom main mode of OFFBOARD (custom_mode = 6 << 16)."""
 
+# PX4 (main, sub) custom modes (px4_custom_mode.h): main 1 MANUAL, 2 ALTCTL, 3 POSCTL,
+# 4 AUTO (sub 2 TAKEOFF, 3 LOITER, 6 LAND), 6 OFFBOARD.
+_PX4_MODES = {
+    (1, 0): "MANUAL",
+    (2, 0): "ALTCTL",
+    (3, 0): "POSCTL",
+    (4, 2): "TAKEOFF",
+    (4, 3): "HOLD",
+    (4, 6): "LAND",
+    (6, 0): "OFFBOARD",
+}
+
 
 class MavlinkClient:
     """The station's side of the link. No I/O until :meth:`open`."""
@@ -107,6 +119,12 @@ class MavlinkClient:
     @property
     def local_address(self) -> tuple[str, int]:
         return self._sock.getsockname()
+
+    @property
+    def mode_name(self) -> str:
+        """The PX4 mode of the last HEARTBEAT, by name (``main/sub`` numbers if unknown)."""
+        main, sub = (self.custom_mode >> 16) & 0xFF, (self.custom_mode >> 24) & 0xFF
+        return _PX4_MODES.get((main, sub), _PX4_MODES.get((main, 0), f"{main}/{sub}"))
 
     @property
     def on_ground(self) -> bool:

@@ -46,10 +46,20 @@ class LinkError(RuntimeError):
 
 @dataclass(frozen=True)
 class StepTiming:
+    """Loop timing and link status at one step (what the dashboard and the log show)."""
+
     latency_s: float
     """Pose arrival → setpoint sent, wall clock, s (nan when no pose came this step)."""
     step_wall_s: float
     """Wall time of :meth:`StationCore.step`, s."""
+    armed: bool = False
+    """The vehicle's last HEARTBEAT said armed."""
+    mode: str = ""
+    """The vehicle's PX4 mode from its last HEARTBEAT (e.g. ``OFFBOARD``)."""
+    heartbeats: int = 0
+    """Vehicle HEARTBEATs received so far."""
+    rejected_input: int = 0
+    """MAVLink input the station dropped so far (foreign source, malformed, unknown)."""
 
 
 @dataclass
@@ -158,7 +168,14 @@ def fly_over_wire(
             elif lockstep and rec.action is None and not station.finished:
                 link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
             latency = time.monotonic() - got.arrival_s if new else float("nan")
-            timing = StepTiming(latency, step_wall)
+            timing = StepTiming(
+                latency,
+                step_wall,
+                link.armed,
+                link.mode_name,
+                link.received["HEARTBEAT"],
+                sum(link.counters.values()),
+            )
             if new and latency > T:
                 flight.deadline_misses += 1
             flight.inputs.append(inp)
