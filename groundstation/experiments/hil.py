@@ -258,6 +258,14 @@ def _pool(specs, keys, commit, traces, jobs):
             yield f.result()
 
 
+def _logged(results, runlog):
+    import time
+
+    for row in results:
+        runlog.write_json("/study/flights", time.time_ns(), row)
+        yield row
+
+
 def _float(row: dict, col: str) -> float:
     return float(row[col])
 
@@ -316,7 +324,11 @@ def run_hil_study(
     quick: bool = False,
     jobs: int | None = None,
     progress: bool = True,
+    log_root: str | Path | None = "logs",
 ) -> dict:
+    """Run (or resume) the study into ``out_dir``; the run itself is also logged under
+    ``log_root/<run-id>/`` (manifest with the configs and commit, one JSON record per
+    finished flight on ``/study/flights``) unless ``log_root`` is None."""
     from groundstation.experiments.results import append_rows, git_commit, read_rows
     from groundstation.logbook.manifest import sha256_file
     from groundstation.station.config import load_station_config
@@ -335,10 +347,24 @@ def run_hil_study(
     csv_path = out / "flights.csv"
     done = {r["key"] for r in read_rows(csv_path, HIL_COLUMNS)}
     todo = [(s, k) for s, k in zip(specs, keys, strict=True) if k not in done]
+    runlog = None
+    if log_root is not None:
+        from groundstation.logbook.run import RunLog
+
+        runlog = RunLog(
+            "study",
+            root=log_root,
+            configs={"study": find_config(config, "study")},
+            models={"knode": model},
+            extra={"study": "hil", "out_dir": str(out), "quick": quick, "flights": len(specs)},
+        ).open()
+        runlog.add_json_channel("/study/flights", {"title": "HIL flight row", "type": "object"})
     if todo:
         commit = git_commit()
         results = _pool([s for s, _ in todo], [k for _, k in todo], commit, str(traces),
                         jobs or os.cpu_count() or 1)  # fmt: skip
+        if runlog is not None:
+            results = _logged(results, runlog)
         append_rows(
             csv_path, results, HIL_COLUMNS, total=len(todo), skipped=len(specs) - len(todo),
             progress=progress,
@@ -347,6 +373,9 @@ def run_hil_study(
     rows = [r for r in read_rows(csv_path, HIL_COLUMNS) if r["key"] in wanted]
     summary = summarise_hil(rows, cfg, quick)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if runlog is not None:
+        runlog.extra["summary"] = summary
+        runlog.close()
     from groundstation.experiments.hil_plots import plot_hil
 
     plot_hil(rows, cfg, out)
