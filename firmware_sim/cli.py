@@ -2,11 +2,17 @@
 
     firmware-sim [--config FILE] [--vehicle FILE] [--firmware FILE] [--scenario FILE]
                  [--mavlink udpin:127.0.0.1:14540] [--zenoh tcp/127.0.0.1:7447]
-                 [--lockstep] [--tlog FILE] [--duration S] [--log-level LEVEL]
+                 [--lockstep] [--tlog FILE] [--signing-key FILE] [--duration S]
+                 [--log-level LEVEL]
+    firmware-sim keygen FILE [--force]
 
 Options override the config file (``configs/emulator/default.toml`` unless ``--config``).
 Logs go to stderr. SIGINT and SIGTERM stop the loop, close the sockets and exit with 0.
 Exit codes: 0 clean stop, 1 runtime failure (e.g. a port in use), 2 bad arguments or config.
+
+``keygen`` writes a new random MAVLink 2 signing key (64 hex characters, mode 0600) for
+``[link] signing_key_file`` here and for the ground station; it never overwrites a file
+unless ``--force``.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh", help="Zenoh endpoint the mocap publisher listens on")
     p.add_argument("--lockstep", action="store_true", help="advance only on setpoints")
     p.add_argument("--tlog", help="write a .tlog of all MAVLink traffic")
+    p.add_argument("--signing-key", help="MAVLink 2 signing key file (turns signing on)")
     p.add_argument("--duration", type=float, help="stop after this much simulation time, s")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -51,6 +58,8 @@ def config_from_args(args: argparse.Namespace):
         link["mavlink"] = args.mavlink
     if args.tlog:
         link["tlog"] = args.tlog
+    if args.signing_key:
+        link["signing_key_file"] = args.signing_key
     if link:
         top["link"] = dataclasses.replace(cfg.link, **link)
     if args.zenoh:
@@ -58,7 +67,28 @@ def config_from_args(args: argparse.Namespace):
     return dataclasses.replace(cfg, **top) if top else cfg
 
 
+def keygen(argv: list[str]) -> int:
+    from firmware_sim.signing import SigningError, write_key_file
+
+    p = argparse.ArgumentParser(
+        prog="firmware-sim keygen", description="write a new MAVLink 2 signing key file"
+    )
+    p.add_argument("file", help="where to write the key (64 hex characters, mode 0600)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    args = p.parse_args(argv)
+    try:
+        path = write_key_file(args.file, overwrite=args.force)
+    except (SigningError, OSError) as exc:
+        print(f"firmware-sim keygen: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote a new signing key to {path}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["keygen"]:
+        return keygen(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         stream=sys.stderr,
@@ -83,18 +113,27 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    from firmware_sim.signing import SigningError
+
     try:
         with emu:
             emu.run(stop, duration_s=args.duration)
+    except SigningError as exc:
+        log.error("%s", exc)
+        return 2
     except OSError as exc:
         log.error("cannot run the emulator: %s", exc)
         return 1
     ep = emu.endpoint
+    rejected = {r.value: n for r, n in ep.counters.items()}
+    rejected |= {r.value: n for r, n in emu.core.commander.rejected.items()}
+    if ep.signing is not None:
+        rejected |= {r.value: n for r, n in ep.signing.rejected.items()}
     log.info(
         "stopped at t=%.3f s after %d periods; rejected inputs: %s",
         emu.core.t_s,
         emu.periods,
-        dict(ep.counters) | {r.value: n for r, n in emu.core.commander.rejected.items()},
+        rejected,
     )
     return 0
 

@@ -25,15 +25,19 @@ T is ``control_period_s`` (10 ms); setpoints are numbered k = 0, 1, 2, ...
    simulation time, without advancing it. A command sent after setpoint k acts from
    (k+1)·T on.
 4. So a ground station loops: send setpoint k, wait for the pose stamped (k+1)·T, compute
-   setpoint k+1. With ``mocap.latency_s = L > 0`` the pose stamped (k+1)·T is published
+   setpoint k+1. Before the first period runs, the emulator waits (up to
+   ``FIRST_SUBSCRIBER_WAIT_S``) until a Zenoh subscriber matches its mocap key: a pose
+   published before the subscription has reached it would be lost and both sides would
+   wait for each other. With ``mocap.latency_s = L > 0`` the pose stamped (k+1)·T is published
    ceil(L/T) periods later, so wait for the newest pose instead. Because time is driven by
    the setpoints, the offboard-loss failsafe triggers in lockstep only through rejected
    setpoints; in realtime it triggers when the stream stops.
 
 Ground: the plant has none, so the core clamps the vehicle at ``commander.ground_z_m``: below
-it the vehicle is put back on the ground at rest and level (a rigid floor without bounce).
-Each contact re-``reset()``s the plant (its only state setter), which also restarts its
-payload schedule, so scenarios should attach payloads once airborne.
+it the vehicle is put back on the ground at rest and level (a rigid floor without bounce),
+with :meth:`Plant.set_state`, which changes only the 13 vehicle numbers: time, motors,
+disturbances and the payload schedule carry on (a payload piece due while the vehicle sits
+on the floor is attached on time).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ import dataclasses
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -80,6 +85,9 @@ __all__ = [
 ]
 
 log = logging.getLogger("firmware_sim")
+
+#: In lockstep, how long the first setpoint waits for a mocap subscriber to appear, s.
+FIRST_SUBSCRIBER_WAIT_S = 3.0
 
 
 @config_dataclass(config=STRICT)
@@ -154,8 +162,8 @@ class EmulatorCore:
         self.plant = Plant(vehicle, scenario, dt_s=plant_dt_s)
         self.firmware = Firmware(firmware)
         self.commander = Commander(commander or CommanderParams())
-        self._accel_world = np.zeros(3)
         self._x = self.plant.x
+        self._v_prev = self._x[VEL].copy()
         self.reset()
 
     # ---- state
@@ -181,7 +189,7 @@ class EmulatorCore:
         self.firmware.reset()
         self.commander = Commander(self.commander.params)
         self._x = self.plant.x
-        self._accel_world = np.zeros(3)
+        self._v_prev = self._x[VEL].copy()  # velocity a tick ago: accelerometer at rest
         self.ticks = 0
         """Plant ticks since the last reset."""
 
@@ -196,7 +204,8 @@ class EmulatorCore:
 
     def snapshot(self) -> VehicleSnapshot:
         """State and accelerometer reading now (the reading is computed only when asked)."""
-        f = specific_force_body(self._x, self._accel_world, GRAVITY_MPS2)
+        accel_world = (self._x[VEL] - self._v_prev) / self.plant.dt_s  # mean over the tick
+        f = specific_force_body(self._x, accel_world, GRAVITY_MPS2)
         return VehicleSnapshot(self.t_s, self._x.copy(), f)
 
     # ---- convenience for in-process use (the MAVLink edge calls the commander directly)
@@ -215,18 +224,19 @@ class EmulatorCore:
 
     def tick(self) -> TickRecord:
         """One plant step: commander -> firmware -> plant -> ground contact."""
-        x = self._x
-        sp = self.commander.update(self.t_s, x)
-        out = self.firmware.tick(x, sp)
-        v_before = x[VEL].copy()
-        self.plant.step_rotors(out.rotor_speeds_cmd_radps)
-        x = self.plant.x
+        x_before = self._x
+        plant = self.plant
+        sp = self.commander.update(plant.t_s, x_before)
+        out = self.firmware.tick(x_before, sp)
+        plant.step_rotors(out.rotor_speeds_cmd_radps)
+        x = plant.x
         if x[2] < self.commander.params.ground_z_m:
             x = self._ground_contact(x)
-        self._accel_world = (x[VEL] - v_before) / self.plant.dt_s  # mean over the tick
+        # A view is enough: state arrays are replaced every tick, never written in place.
+        self._v_prev = x_before[VEL]
         self._x = x
         self.ticks += 1
-        return TickRecord(self.t_s, x, out, self.commander.mode, self.commander.armed)
+        return TickRecord(plant.t_s, x, out, self.commander.mode, self.commander.armed)
 
     def step(self, setpoint: OffboardSetpoint | None = None, on_tick=None) -> TickRecord:
         """Apply ``setpoint`` (if any) now, then advance one control period.
@@ -250,7 +260,7 @@ class EmulatorCore:
         g = hover_state((x[0], x[1], self.commander.params.ground_z_m), yaw)
         x = x.copy()
         x[POS], x[VEL], x[QUAT], x[OMEGA] = g[POS], 0.0, g[QUAT], 0.0
-        self.plant.reset(x, self.t_s, self.plant.rotor_speeds_radps)
+        self.plant.set_state(x)
         return self.plant.x
 
 
@@ -280,17 +290,23 @@ class Emulator:
         """Control periods run so far."""
 
     def open(self) -> Emulator:
-        self.endpoint = MavlinkEndpoint(
-            self.config.link, self.core.commander, self.config.telemetry
-        ).open()
-        self.mocap = MocapPublisher(self.config.mocap).open()
+        try:
+            self.endpoint = MavlinkEndpoint(
+                self.config.link, self.core.commander, self.config.telemetry
+            ).open()
+            self.mocap = MocapPublisher(self.config.mocap).open()
+        except BaseException:
+            self.close()  # nothing half-open stays behind
+            raise
         log.info(
-            "vehicle %s, firmware %s, scenario %s; MAVLink %s (local %s), mocap %s on %s, %s",
+            "vehicle %s, firmware %s, scenario %s; MAVLink %s (local %s, signing %s), "
+            "mocap %s on %s, %s",
             self.core.vehicle.name,
             self.core.firmware.params.name,
             self.core.plant.scenario.name,
             self.config.link.mavlink,
             self.endpoint.local_address,
+            "on" if self.endpoint.signing is not None else "off",
             self.mocap.key,
             self.config.mocap.zenoh,
             "lockstep" if self.config.lockstep else "realtime",
@@ -334,11 +350,15 @@ class Emulator:
         self._emit()
         self.clock.start(core.t_s)
         if self.config.lockstep:
+            waited = False
             while not stop.is_set() and core.t_s < end - 1e-9:
                 ep.send_heartbeat_if_due()
                 if not ep.wait_readable(0.05):
                     continue
                 n = ep.poll_one(core.t_s, core._x)
+                if n and not waited:
+                    waited = True
+                    self._wait_for_mocap_subscriber(stop)
                 for _ in range(n):
                     core.step(None, on_tick=self._emit)
                     self.periods += 1
@@ -351,6 +371,18 @@ class Emulator:
             if core.ticks % core.ticks_per_period == 0:
                 self.periods += 1
             self.clock.sleep_until(core.t_s)
+
+    def _wait_for_mocap_subscriber(self, stop: threading.Event) -> None:
+        """Before lockstep time first moves, let the ground station's Zenoh subscription
+        arrive (a pose published to nobody is lost, and the client would wait for it
+        forever); give up after ``FIRST_SUBSCRIBER_WAIT_S``, for clients without mocap."""
+        t_end = time.monotonic() + FIRST_SUBSCRIBER_WAIT_S
+        while not self.mocap.has_subscriber:
+            if stop.is_set() or time.monotonic() > t_end:
+                log.warning("lockstep starts with no mocap subscriber on %s", self.mocap.key)
+                return
+            self.endpoint.send_heartbeat_if_due()
+            time.sleep(0.002)
 
     def start_thread(self) -> tuple[threading.Thread, threading.Event]:
         """Run :meth:`run` in a daemon thread (tests); set the returned event to stop it."""

@@ -55,28 +55,44 @@ def _vec3(v: ArrayLike, what: str) -> Array:
     return a
 
 
+def _swap_xy_flip_z(v: ArrayLike, what: str) -> Array:
+    if isinstance(v, (list, tuple)) and len(v) == 3:
+        # The common case at the MAVLink edge (one vector per message), without np.stack.
+        x, y, z = (float(a) for a in v)
+        return np.array([y, x, -z])
+    a = _vec3(v, what)
+    if a.ndim == 1:
+        x, y, z = a.tolist()
+        return np.array([y, x, -z])
+    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+
+
+def _flip_yz(v: ArrayLike, what: str) -> Array:
+    a = _vec3(v, what)
+    if a.ndim == 1:
+        x, y, z = a.tolist()
+        return np.array([x, -y, -z])
+    return np.stack([a[..., 0], -a[..., 1], -a[..., 2]], axis=-1)
+
+
 def enu_to_ned(v_enu: ArrayLike) -> Array:
     """World ENU components -> NED ``(y, x, −z)`` (positions, velocities, accelerations)."""
-    v = _vec3(v_enu, "enu_to_ned")
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return _swap_xy_flip_z(v_enu, "enu_to_ned")
 
 
 def ned_to_enu(v_ned: ArrayLike) -> Array:
     """World NED components -> ENU (the same swap as :func:`enu_to_ned`)."""
-    v = _vec3(v_ned, "ned_to_enu")
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+    return _swap_xy_flip_z(v_ned, "ned_to_enu")
 
 
 def flu_to_frd(v_flu: ArrayLike) -> Array:
     """Body FLU components -> FRD ``(x, −y, −z)`` (body rates, specific force)."""
-    v = _vec3(v_flu, "flu_to_frd")
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+    return _flip_yz(v_flu, "flu_to_frd")
 
 
 def frd_to_flu(v_frd: ArrayLike) -> Array:
     """Body FRD components -> FLU (the same flip as :func:`flu_to_frd`)."""
-    v = _vec3(v_frd, "frd_to_flu")
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+    return _flip_yz(v_frd, "frd_to_flu")
 
 
 def _unit_quat(q: ArrayLike, what: str) -> Array:

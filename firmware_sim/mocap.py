@@ -14,6 +14,14 @@ Wire format (DESIGN.md, notes/ecosystem.md §3):
 Zenoh runs as a loopback-only peer by default: multicast and gossip scouting off, one
 explicit ``listen`` (or ``connect``) endpoint on 127.0.0.1.
 
+Transport security (optional): ``mocap.zenoh_config`` names a Zenoh JSON5 config file that
+is used as the base (TLS certificates, mutual TLS, user/password, access control); the
+endpoint (``mocap.zenoh``, e.g. ``tls/127.0.0.1:7447``), the role and "scouting off" are
+still set from this config on top of it. ``configs/zenoh/tls_example.json5`` is a working
+example (TLS with client certificates, and an ACL that lets only the ground station's
+certificate subscribe to the mocap keys); ``configs/zenoh/README.md`` says how to make the
+certificates.
+
 The measurement model (:class:`MocapModel`) is pure and deterministic for a seed: it samples
 the true state every ``1/rate_hz`` of simulation time, adds Gaussian position noise
 (σ per axis) and a random small rotation (σ per axis, body frame), drops a sample with
@@ -77,6 +85,9 @@ class MocapParams:
     """Zenoh endpoint (loopback by default)."""
     zenoh_role: Literal["listen", "connect"] = "listen"
     """Whether the emulator listens on ``zenoh`` (default) or connects to it."""
+    zenoh_config: str = ""
+    """A Zenoh JSON5 config file to start from (TLS, authentication, access control);
+    "" = none. Its endpoints and scouting are replaced by the settings above."""
 
 
 def mocap_key(body: str) -> str:
@@ -193,11 +204,15 @@ def decode_pose_stamped(payload: bytes) -> tuple[float, np.ndarray, np.ndarray, 
     )
 
 
-def zenoh_loopback_config(endpoint: str, role: Literal["listen", "connect"] = "listen"):
+def zenoh_loopback_config(
+    endpoint: str, role: Literal["listen", "connect"] = "listen", config_file: str = ""
+):
     """A ``zenoh.Config`` for a peer with scouting off and one explicit endpoint.
 
     Nothing else is listened on or connected to, so with a 127.0.0.1 endpoint (the default)
-    the session is loopback-only; another address must be asked for explicitly.
+    the session is loopback-only; another address must be asked for explicitly. With
+    ``config_file`` (JSON5), that file is the base: its TLS, authentication and access
+    control settings apply, while mode, endpoints and scouting are set as above.
     """
     import zenoh
 
@@ -207,7 +222,18 @@ def zenoh_loopback_config(endpoint: str, role: Literal["listen", "connect"] = "l
         "listen": {"endpoints": [endpoint] if role == "listen" else []},
         "connect": {"endpoints": [endpoint] if role == "connect" else []},
     }
-    return zenoh.Config.from_json5(json.dumps(conf))
+    if not config_file:
+        return zenoh.Config.from_json5(json.dumps(conf))
+    try:
+        base = zenoh.Config.from_file(config_file)
+    except Exception as exc:  # zenoh raises its own ZError with the parser's message
+        raise ValueError(f"{config_file}: not a usable Zenoh config ({exc})") from None
+    base.insert_json5("mode", json.dumps(conf["mode"]))
+    base.insert_json5("scouting/multicast/enabled", "false")
+    base.insert_json5("scouting/gossip/enabled", "false")
+    base.insert_json5("listen/endpoints", json.dumps(conf["listen"]["endpoints"]))
+    base.insert_json5("connect/endpoints", json.dumps(conf["connect"]["endpoints"]))
+    return base
 
 
 class MocapPublisher:
@@ -223,7 +249,8 @@ class MocapPublisher:
     def open(self) -> MocapPublisher:
         import zenoh
 
-        self._session = zenoh.open(zenoh_loopback_config(self.params.zenoh, self.params.zenoh_role))
+        p = self.params
+        self._session = zenoh.open(zenoh_loopback_config(p.zenoh, p.zenoh_role, p.zenoh_config))
         self._pub = self._session.declare_publisher(
             self.key,
             encoding=zenoh.Encoding.APPLICATION_CDR,
@@ -232,6 +259,13 @@ class MocapPublisher:
             express=True,
         )
         return self
+
+    @property
+    def has_subscriber(self) -> bool:
+        """Whether a subscriber somewhere matches the key (Zenoh's matching status)."""
+        if self._pub is None:
+            raise RuntimeError("MocapPublisher.open() first")
+        return bool(self._pub.matching_status.matching)
 
     def publish(self, sample: PoseSample) -> None:
         if self._pub is None:

@@ -32,7 +32,7 @@ from firmware_sim.payload import (
     cable_mode_amplification,
     cable_tension_N,
 )
-from firmware_sim.physics.integrators import dopri5_step
+from firmware_sim.physics.integrators import dopri5_step_floats
 from firmware_sim.physics.rigid_body import RigidBody
 from firmware_sim.physics.rotors import MotorBank, allocate, mixer_matrix
 from firmware_sim.scenario import Scenario
@@ -115,6 +115,29 @@ class Plant:
         self._rotors_from_u = False
         self._attach_due()
 
+    def set_state(self, x: ArrayLike) -> None:
+        """Replace the vehicle's 13 state numbers now, keeping everything else.
+
+        Unlike :meth:`reset`, the time, the payload (its schedule and, if one hangs, its
+        position and velocity), the disturbances and the motor speeds carry on, so an edge
+        that moves the vehicle (the emulator's floor) does not restart the scenario. The
+        quaternion must be unit to within 1e-3 and is re-normalised; anything further off
+        is refused, since it means a caller mixed up the layout or the convention.
+        """
+        x = np.array(x, dtype=float)
+        if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"x must be 13 finite numbers [p, v, q_wxyz, omega], got {x}")
+        qn = math.sqrt(float(x[6:10] @ x[6:10]))
+        if abs(qn - 1.0) > 1e-3:
+            raise ValueError(
+                f"x's quaternion x[6:10] = {x[6:10]} has norm {qn:.6g}, expected a unit "
+                "quaternion [qw, qx, qy, qz]"
+            )
+        x[6:10] /= qn
+        y = self._y.copy()
+        y[:STATE_DIM] = x
+        self._y = y
+
     @property
     def t_s(self) -> float:
         """Plant time, s (``t0 + k dt``, so it does not accumulate rounding)."""
@@ -190,8 +213,8 @@ class Plant:
             self._payload_mass = new.mass_kg
             self._next_piece += 1
 
-    def _xdot(self, t: float, y: np.ndarray) -> np.ndarray:
-        s = y.tolist()
+    def _xdot(self, t: float, s: list[float]) -> list[float]:
+        """ẋ (13 or 19 floats) at time ``t`` and state ``s`` (a list of floats)."""
         eta, tx, ty, tz = self._u
         if self._dist_null:
             fx = fy = fz = mx = my = mz = 0.0
@@ -199,7 +222,7 @@ class Plant:
             fx, fy, fz, mx, my, mz = self._dist(t, s)
         mp = self._payload_mass
         if mp == 0.0:
-            return np.array(self._body.xdot(s, eta, tx, ty, tz, fx, fy, fz, mx, my, mz))
+            return self._body.xdot(s, eta, tx, ty, tz, fx, fy, fz, mx, my, mz)
         tension, ex, ey, ez = cable_tension_N(
             self._schedule,  # type: ignore[arg-type]
             (s[13] - s[0], s[14] - s[1], s[15] - s[2]),
@@ -209,14 +232,17 @@ class Plant:
         d = self._body.xdot(s, eta, tx, ty, tz, fx + cx, fy + cy, fz + cz, mx, my, mz)
         inv = 1.0 / mp
         d += (s[16], s[17], s[18], -cx * inv, -cy * inv, -cz * inv - self.gravity_mps2)
-        return np.array(d)
+        return d
 
     def _advance(self) -> None:
-        y = dopri5_step(self._xdot, self.t_s, self._y, self.dt_s)
+        # Plain floats: on 13-19 numbers this is about twice as fast as the NumPy step and
+        # gives the same bits (see dopri5_step_floats).
+        ys = dopri5_step_floats(self._xdot, self.t_s, self._y.tolist(), self.dt_s)
+        if not all(map(math.isfinite, ys)):
+            raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.4f} s")
+        y = np.array(ys)
         q = y[6:10]
         y[6:10] = q / math.sqrt(float(q @ q))
-        if not np.all(np.isfinite(y)):
-            raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.4f} s")
         self._y = y
         self._k += 1
         self._attach_due()
@@ -233,9 +259,15 @@ class Plant:
     def step_rotors(self, omega_cmd_radps: ArrayLike) -> None:
         """Advance ``dt_s`` from four rotor-speed commands (rad/s, M1..M4): saturation and
         motor lag, then the mixer; the step holds the motors' mean wrench over the step."""
-        mean_sq = self._motors.step(omega_cmd_radps, self.dt_s)
+        w = omega_cmd_radps
+        if not isinstance(w, np.ndarray) or w.dtype != np.float64:
+            w = np.asarray(w, dtype=float)
+        if w.shape != (4,):
+            raise ValueError(f"omega_cmd_radps must be 4 finite numbers, got {w}")
+        cmd = w.tolist()
+        mean_sq = np.array(self._motors.step_floats(cmd, self.dt_s))
         u = self._mixer @ (self.vehicle.rotor.k_f_N_per_radps2 * mean_sq)
-        self._u = tuple(float(a) for a in u)  # type: ignore[assignment]
+        self._u = tuple(u.tolist())  # type: ignore[assignment]
         self._rotors_from_u = False
         self._advance()
 

@@ -16,6 +16,12 @@ Offboard rules (:class:`Commander`, no I/O, time passed in)
   shown as PX4 ALTCTL), then after ``land_after_s`` more it lands (LAND, shown as PX4
   AUTO.LAND) and disarms on touchdown. It stays there until a client commands a mode again
   (like PX4, a resumed stream alone does not re-enter OFFBOARD).
+* Re-engaging after an offboard loss: until OFFBOARD has been entered again, switching to it
+  also needs the current setpoint stream (valid setpoints with no gap longer than
+  ``offboard_loss_timeout_s``) to have run for ``reengage_stream_s`` (default 1 s, PX4's
+  advice for entering offboard); earlier requests get TEMPORARILY_REJECTED and are counted
+  as ``REENGAGE_TOO_EARLY``. A ground station that died and came back must prove a steady
+  stream before it flies the vehicle again.
 
 MAVLink endpoint (:class:`MavlinkEndpoint`)
 -------------------------------------------
@@ -31,7 +37,15 @@ It does *not* use ``mavutil``'s ``udpin``, which adds every sender to its client
 telemetry goes only to the authorised GCS address (the first source that sends a valid
 MAVLink frame, or a configured one), and datagrams from any other address are counted as
 ``FOREIGN_SOURCE`` and dropped. Bad CRC, bad framing, unknown message ids, wrong target ids,
-unsupported frames or masks and non-finite fields are counted and never applied.
+unsupported frames or masks and non-finite fields are counted and never applied; a datagram
+that does not start with a MAVLink start byte is rejected whole without parsing (senders put
+whole frames in a datagram), so floods of garbage stay cheap. Every datagram ends in a
+counter: ``received`` (by message type) or a reject reason.
+
+With ``[link] signing_key_file`` set (``firmware_sim.signing``), every frame must be MAVLink 2,
+correctly signed with the shared key, fresh and not replayed; refusals are counted by reason
+in ``endpoint.signing.rejected``, only a signed frame can make its sender the GCS, everything
+sent is signed, and the tlog holds the frames with their signatures stripped.
 
 Telemetry (sim time, so lockstep runs give the same stream): ATTITUDE_QUATERNION, HIGHRES_IMU
 (body specific force and rates, FRD), LOCAL_POSITION_NED, SYS_STATUS, EXTENDED_SYS_STATE, at
@@ -42,8 +56,10 @@ clock, so that a client discovers a lockstep vehicle before its first step.
 from __future__ import annotations
 
 import enum
+import logging
 import math
 import os
+import select
 import socket
 import struct
 import time
@@ -60,12 +76,14 @@ from firmware_sim import frames
 from firmware_sim.config import STRICT
 from firmware_sim.firmware.mellinger import PositionSetpoint
 from firmware_sim.rotation import quat_to_rotmat
+from firmware_sim.signing import Signing, load_key, strip_signature
 from firmware_sim.state import OMEGA, POS, QUAT, VEL
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil is imported (MAVLink 2 framing)
 from pymavlink import mavutil
 
 mavlink = mavutil.mavlink
+log = logging.getLogger("firmware_sim")
 
 __all__ = [
     "TYPE_MASK_ACCEL",
@@ -116,6 +134,7 @@ class Reject(enum.Enum):
     OUT_OF_RANGE = "out_of_range"  # beyond the configured limits
     DISARMED = "disarmed"  # a valid setpoint while disarmed (seen, not applied)
     UNSUPPORTED_COMMAND = "unsupported_command"  # a COMMAND_LONG we do not implement
+    REENGAGE_TOO_EARLY = "reengage_too_early"  # OFFBOARD after a loss, stream not long enough
 
 
 class Verdict(enum.Enum):
@@ -164,6 +183,9 @@ class CommanderParams:
     """Largest accepted |velocity setpoint| per axis, m/s."""
     max_position_m: Positive = 100.0
     """Largest accepted |position setpoint| per axis, m."""
+    reengage_stream_s: NonNegative = 1.0
+    """After an offboard-loss failsafe, OFFBOARD is entered again only once the setpoint
+    stream has run this long, s (PX4 docs: stream for more than 1 s before switching)."""
 
 
 @dataclass(frozen=True)
@@ -194,6 +216,11 @@ class Commander:
     rejected: Counter = field(default_factory=Counter)
     """Counts of :class:`Reject` reasons for setpoints and commands."""
     last_valid_setpoint_t_s: float = -math.inf
+    stream_since_t_s: float = -math.inf
+    """When the current setpoint stream began (its first valid setpoint after a gap longer
+    than ``offboard_loss_timeout_s``), s."""
+    reengage_guard: bool = False
+    """Set by an offboard-loss failsafe; cleared when OFFBOARD is entered again."""
     setpoint: OffboardSetpoint | None = None
     """The latest valid setpoint received while armed (None: none yet)."""
     mode_since_t_s: float = 0.0
@@ -216,14 +243,18 @@ class Commander:
             parts.append((sp.position_world_m, p.max_position_m))
         if sp.velocity_world_mps is not None:
             parts.append((sp.velocity_world_mps, p.max_velocity_mps))
-        values = [np.asarray(v, dtype=float) for v, _ in parts]
-        if any(v.shape != (3,) for v in values):
+        values = []
+        for v, lim in parts:
+            a = np.asarray(v, dtype=float)
+            if a.shape != (3,):
+                return Reject.NON_FINITE
+            xs = a.tolist()  # plain floats: this runs for every setpoint, 100+ times a second
+            if not all(map(math.isfinite, xs)):
+                return Reject.NON_FINITE
+            values.append((xs, lim))
+        if sp.yaw_rad is not None and not math.isfinite(sp.yaw_rad):
             return Reject.NON_FINITE
-        if not all(np.all(np.isfinite(v)) for v in values) or (
-            sp.yaw_rad is not None and not math.isfinite(sp.yaw_rad)
-        ):
-            return Reject.NON_FINITE
-        if any(np.any(np.abs(v) > lim) for v, (_, lim) in zip(values, parts, strict=True)):
+        if any(abs(x) > lim for xs, lim in values for x in xs):
             return Reject.OUT_OF_RANGE
         return None
 
@@ -231,6 +262,8 @@ class Commander:
         """Take a setpoint; returns why it was not applied (counted), or None."""
         reason = self.validate(sp)
         if reason is None:
+            if not self.stream_alive(t_s):
+                self.stream_since_t_s = t_s  # a gap: a new stream starts here
             self.last_valid_setpoint_t_s = t_s
             if not self.armed:
                 reason = Reject.DISARMED
@@ -263,8 +296,16 @@ class Commander:
     def set_mode(self, mode: FlightMode, t_s: float, x: np.ndarray) -> Verdict:
         if mode is FlightMode.FAILSAFE_HOLD:
             return Verdict.DENIED  # a failsafe is entered, never commanded
-        if mode is FlightMode.OFFBOARD and not self.stream_alive(t_s):
-            return Verdict.TEMPORARILY_REJECTED
+        if mode is FlightMode.OFFBOARD:
+            if not self.stream_alive(t_s):
+                return Verdict.TEMPORARILY_REJECTED
+            if (
+                self.reengage_guard
+                and t_s - self.stream_since_t_s < self.params.reengage_stream_s - 1e-9
+            ):
+                self.rejected[Reject.REENGAGE_TOO_EARLY] += 1
+                return Verdict.TEMPORARILY_REJECTED
+            self.reengage_guard = False
         if mode in (FlightMode.TAKEOFF, FlightMode.LAND) and not self.armed:
             return Verdict.DENIED
         if mode is not self.mode or mode is FlightMode.HOLD:
@@ -290,6 +331,7 @@ class Commander:
         p = self.params
         if self.mode is FlightMode.OFFBOARD and not self.stream_alive(t_s):
             self._enter(FlightMode.FAILSAFE_HOLD, t_s, x)
+            self.reengage_guard = True
         if self.mode is FlightMode.FAILSAFE_HOLD and t_s - self.mode_since_t_s > p.land_after_s:
             self._enter(FlightMode.LAND, t_s, x)
             # A failsafe landing stays level (no horizontal position to fly back to).
@@ -401,6 +443,7 @@ class TelemetryScheduler:
         }
         self._interval = dict(self._default)
         self._next: dict[int, float] = {}
+        self._earliest: float | None = None  # min over the next deadlines; None = recompute
 
     def streams(self) -> frozenset[int]:
         return frozenset(self._default)
@@ -421,14 +464,17 @@ class TelemetryScheduler:
         else:
             return Verdict.DENIED
         self._next.pop(msg_id, None)
+        self._earliest = None
         return Verdict.ACCEPTED
 
     def any_due(self, t_s: float) -> bool:
         """Whether :meth:`due` would return something at ``t_s`` (changes nothing)."""
-        return any(
-            iv is not None and t_s + 1e-9 >= self._next.get(mid, t_s)
-            for mid, iv in self._interval.items()
-        )
+        if self._earliest is None:  # asked every plant tick: keep the answer cheap
+            active = [mid for mid, iv in self._interval.items() if iv is not None]
+            if any(mid not in self._next for mid in active):
+                return bool(active)  # a stream that never fired is due at once
+            self._earliest = min((self._next[mid] for mid in active), default=math.inf)
+        return t_s + 1e-9 >= self._earliest
 
     def due(self, t_s: float) -> list[int]:
         out = []
@@ -441,6 +487,7 @@ class TelemetryScheduler:
                 out.append(mid)
                 nxt += interval
                 self._next[mid] = nxt if nxt + eps > t_s else t_s + interval
+        self._earliest = None
         return out
 
 
@@ -523,11 +570,21 @@ class LinkParams:
     """``udpin:HOST:PORT`` (listen; reply to the authorised GCS) or ``udpout:HOST:PORT``."""
     gcs: str = "first"
     """Authorised GCS: ``"first"`` (first source of a valid frame) or ``"HOST:PORT"``."""
+    gcs_timeout_s: NonNegative = 0.0
+    """With ``gcs = "first"``: once the GCS has sent no valid frame for this long (wall
+    clock, s), the next source of a valid (with signing: correctly signed) frame becomes
+    the GCS, so a restarted ground station on a new port can take over. 0 = never: the
+    first GCS stays the only one (a restarted one must reuse its address)."""
     system_id: Annotated[int, Field(ge=1, le=255)] = 1
     component_id: Annotated[int, Field(ge=1, le=255)] = 1
     tlog: str = ""
     """Path of a .tlog ("" = none): every packet sent, and every valid packet received from
-    the GCS (8-byte big-endian µs Unix time + raw packet; garbage is counted, not logged)."""
+    the GCS (8-byte big-endian µs Unix time + raw packet; garbage is counted, not logged).
+    With signing on, packets are logged with their signatures stripped."""
+    signing_key_file: str = ""
+    """MAVLink 2 signing key file ("" = signing off): 64 hex characters or a passphrase, see
+    ``firmware_sim.signing``; make one with ``firmware-sim keygen FILE``. When set, every
+    frame must be correctly signed, fresh and not replayed, and everything sent is signed."""
 
 
 _MAV_RESULT = {
@@ -538,6 +595,8 @@ _MAV_RESULT = {
 }
 
 _COMMAND_MESSAGES = ("COMMAND_LONG", "COMMAND_INT")
+# Refusals of well-formed input by the rules (not malformed, not counted in SYS_STATUS errors).
+_NOT_MALFORMED = (Reject.DISARMED, Reject.REENGAGE_TOO_EARLY)
 # Messages a GCS sends that need no action (not malformed, just nothing to do).
 _QUIET = ("HEARTBEAT", "PING", "SYSTEM_TIME", "TIMESYNC", "PARAM_REQUEST_LIST", "COMMAND_ACK")
 
@@ -565,13 +624,21 @@ class MavlinkEndpoint:
         self.received: Counter = Counter()
         """Counts of valid messages received, by type name."""
         self.sent: Counter = Counter()
+        self.datagrams = 0
+        self.gcs_changes = 0
+        """Times a silent GCS was replaced by a new source (``gcs_timeout_s``)."""
+        self._gcs_heard_wall_s = -math.inf
+        """Datagrams received (every one ends in a counter: received, or a reject reason)."""
         self.gcs_address: tuple[str, int] | None = None
         self._sock: socket.socket | None = None
+        self._poller = None
         self._tlog = TlogWriter(params.tlog) if params.tlog else None
         self._next_heartbeat_wall_s = 0.0
         self._parser = mavlink.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
         self._out = mavlink.MAVLink(None, params.system_id, params.component_id)
+        self.signing: Signing | None = None
+        """MAVLink 2 signing (after :meth:`open`, when a key file is configured)."""
         kind, host, port = parse_address(params.mavlink)
         self._kind, self._host, self._port = kind, host, port
         if kind == "udpout":
@@ -588,6 +655,9 @@ class MavlinkEndpoint:
     # ---- lifecycle
 
     def open(self) -> MavlinkEndpoint:
+        if self.params.signing_key_file and self.signing is None:
+            self.signing = Signing(load_key(self.params.signing_key_file))
+            self.signing.attach(self._parser, self._out)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # Room for a burst of setpoints (lockstep clients may queue many periods at once).
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -597,12 +667,15 @@ class MavlinkEndpoint:
             sock.bind(("127.0.0.1" if self._host in ("127.0.0.1", "localhost") else "", 0))
         sock.setblocking(False)
         self._sock = sock
+        self._poller = select.poll()  # made once: the lockstep loop waits on it every period
+        self._poller.register(sock, select.POLLIN)
         if self._tlog is not None:
             self._tlog.open()
         return self
 
     def close(self) -> None:
         if self._sock is not None:
+            self._poller = None
             self._sock.close()
             self._sock = None
         if self._tlog is not None:
@@ -623,20 +696,20 @@ class MavlinkEndpoint:
     @property
     def malformed_total(self) -> int:
         """Every input counted as not applied, at the link and by the commander."""
-        return sum(self.counters.values()) + sum(
-            n for r, n in self.commander.rejected.items() if r is not Reject.DISARMED
+        signing = self.signing.rejected_total if self.signing is not None else 0
+        return (
+            sum(self.counters.values())
+            + signing
+            + sum(n for r, n in self.commander.rejected.items() if r not in _NOT_MALFORMED)
         )
 
     # ---- input
 
     def wait_readable(self, timeout_s: float) -> bool:
         """Block until a datagram is pending (or the timeout)."""
-        import select
-
-        if self._sock is None:
+        if self._poller is None:
             return False
-        r, _, _ = select.select([self._sock], [], [], max(timeout_s, 0.0))
-        return bool(r)
+        return bool(self._poller.poll(max(timeout_s, 0.0) * 1000.0))
 
     def poll(self, t_s: float, x: np.ndarray, max_datagrams: int = 1000) -> int:
         """Handle pending datagrams at sim time ``t_s``; returns how many setpoint messages came."""
@@ -657,19 +730,35 @@ class MavlinkEndpoint:
 
     def handle_datagram(self, data: bytes, addr: tuple[str, int], t_s: float, x: np.ndarray) -> int:
         """Parse one datagram and apply what is valid; returns the number of setpoint messages."""
+        self.datagrams += 1
+        takeover = False
         if self.gcs_address is not None and addr != self.gcs_address:
-            self.counters[Reject.FOREIGN_SOURCE] += 1
+            if not self._gcs_released():
+                self.counters[Reject.FOREIGN_SOURCE] += 1
+                return 0
+            takeover = True
+        if not data:
+            self.counters[Reject.BAD_FRAME] += 1  # an empty datagram holds no frame
             return 0
         msgs = self._parse(data)
-        if self.gcs_address is None:
-            if not any(m is not None and _is_valid(m) for m in msgs):
+        valid = any(m is not None and _is_valid(m) for m in msgs)
+        if self.gcs_address is None or takeover:
+            if not valid:
                 self._count_invalid(msgs)
                 return 0
+            if takeover:
+                self.gcs_changes += 1
+                log.warning(
+                    "GCS %s:%d silent for over %.1f s: %s:%d takes over",
+                    *self.gcs_address, self.params.gcs_timeout_s, *addr,
+                )  # fmt: skip
             self.gcs_address = addr  # the first valid frame's source becomes the GCS
+        if valid:
+            self._gcs_heard_wall_s = time.monotonic()
         if self._tlog is not None:
             for m in msgs:
                 if m is not None and _is_valid(m):
-                    self._tlog.write(m.get_msgbuf())
+                    self._tlog.write(self._loggable(m.get_msgbuf()))
         n = 0
         for m in msgs:
             if m is None or not _is_valid(m):
@@ -681,7 +770,21 @@ class MavlinkEndpoint:
                 self.counters[Reject.BAD_FRAME] += 1
         return n
 
+    def _gcs_released(self) -> bool:
+        """Whether a silent GCS may be replaced (``gcs_timeout_s`` > 0, ``gcs = "first"``)."""
+        p = self.params
+        return (
+            p.gcs_timeout_s > 0
+            and self._kind == "udpin"
+            and p.gcs == "first"
+            and time.monotonic() - self._gcs_heard_wall_s > p.gcs_timeout_s
+        )
+
     def _parse(self, data: bytes) -> list:
+        if data[0] != mavlink.PROTOCOL_MARKER_V2 and data[0] != mavlink.PROTOCOL_MARKER_V1:
+            # A sender puts whole frames in a datagram, so one that does not start with a
+            # frame is garbage; rejecting it here spares pymavlink's byte-by-byte resync.
+            return [None]
         p = self._parser
         try:
             msgs = p.parse_buffer(data) or []
@@ -696,8 +799,13 @@ class MavlinkEndpoint:
         p.have_prefix_error = False
         return msgs
 
+    def _loggable(self, frame: bytes) -> bytes:
+        return strip_signature(frame) if self.signing is not None else frame
+
     def _count_invalid(self, msgs: list) -> None:
         for m in msgs:
+            if m is not None and self.signing is not None and self.signing.is_signature_error(m):
+                continue  # counted by reason in self.signing.rejected
             if m is None or m.get_type() == "BAD_DATA":
                 self.counters[Reject.BAD_FRAME] += 1
             elif not _is_valid(m):
@@ -797,7 +905,7 @@ class MavlinkEndpoint:
         buf = msg.pack(self._out)
         self.sent[msg.get_type()] += 1
         if self._tlog is not None:
-            self._tlog.write(buf)
+            self._tlog.write(self._loggable(buf))
         if self._sock is not None and self.gcs_address is not None:
             try:
                 self._sock.sendto(buf, self.gcs_address)

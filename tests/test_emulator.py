@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
-import queue
 import socket
+import threading
 import time
 
 import numpy as np
@@ -151,6 +151,40 @@ def _profile(k: int) -> np.ndarray:
     return np.array([0.5 * np.sin(2 * t), 0.3 * np.cos(3 * t), -0.4 * np.sin(t)])
 
 
+class PoseChannel:
+    """The client's mocap input: a Zenoh FIFO channel read in the calling thread (no callback
+    thread, no queue), with a stall guard, since FIFO recv() has no timeout."""
+
+    def __init__(self, session, key: str, stall_s: float = 5.0) -> None:
+        self.session, self.key = session, key
+        self.sub = session.declare_subscriber(key)
+        self.progress = 0
+        self._done = threading.Event()
+        self._guard = threading.Thread(target=self._watch, args=(stall_s,), daemon=True)
+        self._guard.start()
+
+    def _watch(self, stall_s: float) -> None:
+        last, t_last = -1, time.monotonic()
+        while not self._done.wait(0.25):
+            if self.progress != last:
+                last, t_last = self.progress, time.monotonic()
+            elif time.monotonic() - t_last > stall_s:
+                self.session.put(self.key, b"")  # wakes recv(): see next()
+                t_last = time.monotonic()
+
+    def next(self):
+        payload = self.sub.recv().payload.to_bytes()
+        if not payload:
+            raise AssertionError("no mocap pose for 5 s: the lockstep loop stalled")
+        self.progress += 1
+        return decode_pose_stamped(payload)
+
+    def close(self) -> None:
+        self._done.set()
+        self._guard.join()
+        self.sub.undeclare()
+
+
 def test_lockstep_over_mavlink_and_zenoh_matches_in_process(tmp_path):
     import zenoh
 
@@ -166,22 +200,20 @@ def test_lockstep_over_mavlink_and_zenoh_matches_in_process(tmp_path):
     )
     n_steps = 300
     emu = Emulator(cfg).open()
-    poses: queue.Queue = queue.Queue()
     session = zenoh.open(zenoh_loopback_config(endpoint, "connect"))
-    sub = session.declare_subscriber(
-        "mocap/cf1/pose", lambda s: poses.put(decode_pose_stamped(s.payload.to_bytes()))
-    )
+    poses = PoseChannel(session, "mocap/cf1/pose")
     th, stop = emu.start_thread()
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
+    gcs.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 14)  # telemetry is not read
     mav = ml.MAVLink(None, 255, 190)
     addr = emu.endpoint.local_address
     try:
-        time.sleep(0.3)  # let the Zenoh session connect
         gcs.sendto(
             mav.command_long_encode(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
             .pack(mav), addr
         )  # fmt: skip
+        # The emulator holds the first period until our subscription has reached it.
         wall0 = time.perf_counter()
         last = None
         for k in range(n_steps):
@@ -191,19 +223,22 @@ def test_lockstep_over_mavlink_and_zenoh_matches_in_process(tmp_path):
                     mav.command_long_encode(1, 1, ml.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
                     .pack(mav), addr
                 )  # fmt: skip
+                wall0 = None
             while True:  # wait for this period's pose
-                last = poses.get(timeout=5.0)
+                last = poses.next()
                 if last[0] >= (k + 1) * PERIOD - 1e-6:
                     break
+            if wall0 is None:  # time from the first period on, without the connection wait
+                wall0 = time.perf_counter()
         wall = time.perf_counter() - wall0
     finally:
         stop.set()
         th.join(5.0)
-        sub.undeclare()
+        poses.close()
         session.close()
         gcs.close()
         emu.close()
-    ratio = n_steps * PERIOD / wall
+    ratio = (n_steps - 1) * PERIOD / wall
     print(f"lockstep over MAVLink + Zenoh: {ratio:.1f}x real time")
     assert emu.periods == n_steps
     assert last[0] == pytest.approx(n_steps * PERIOD, abs=1e-9)
@@ -297,3 +332,29 @@ def test_takeoff_hold_and_land_in_process(vehicle):
         if not c.armed:
             break
     assert not c.armed and core.x[2] < 0.03
+
+
+def test_mocap_publisher_sees_when_a_subscriber_matches():
+    """What lockstep waits for before its first period (a pose sent to nobody is lost)."""
+    import zenoh
+
+    from firmware_sim.mocap import MocapPublisher
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = MocapPublisher(MocapParams(zenoh=endpoint)).open()
+    session = zenoh.open(zenoh_loopback_config(endpoint, "connect"))
+    try:
+        assert not pub.has_subscriber
+        sub = session.declare_subscriber("mocap/cf1/pose")
+        t_end = time.monotonic() + 5.0
+        while not pub.has_subscriber and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert pub.has_subscriber
+        sub.undeclare()
+        t_end = time.monotonic() + 5.0
+        while pub.has_subscriber and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert not pub.has_subscriber
+    finally:
+        session.close()
+        pub.close()

@@ -372,3 +372,19 @@ def test_px4_order_stream_then_mode_then_arm():
     sp = c.update(0.3, x)
     np.testing.assert_array_equal(sp.acceleration_world_mps2, [0.0, 0.0, 1.0])
     assert np.all(np.isnan(sp.position_world_m))
+
+
+def test_any_due_agrees_with_due_through_interval_changes():
+    import copy
+
+    s = TelemetryScheduler(TelemetryRates())
+    for k in range(600):
+        t = k * 0.002
+        if k == 150:
+            s.set_interval_us(ml.MAVLINK_MSG_ID_HIGHRES_IMU, 3000)
+        if k == 300:
+            s.set_interval_us(ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, -1)
+        expected = bool(copy.deepcopy(s).due(t))
+        assert s.any_due(t) == expected, t
+        if k % 3:  # the emulator calls due() only when any_due() said so; here not always
+            s.due(t)

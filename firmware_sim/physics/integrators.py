@@ -3,15 +3,21 @@
 :func:`dopri5_step` is the 5th-order solution of the Dormand–Prince pair (the "RK45" the
 paper uses for its plant at 2 ms and for the L1 state predictor), taken at a fixed step with
 no error control, since a real-time loop needs a fixed cost per step.
+
+:func:`dopri5_step_floats` is the same step on plain Python floats (lists), for the plant's
+13-19 numbers, where NumPy's per-call overhead dominates. It performs the same IEEE-754
+operations in the same order as :func:`dopri5_step` (``y + (h a_ij) k_j`` term by term, zero
+coefficients skipped), so the two agree bit for bit.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["dopri5_step", "rk4_step"]
+__all__ = ["dopri5_step", "dopri5_step_floats", "rk4_step"]
 
 # Dormand & Prince (1980) tableau; the 5th-order weights B equal the last row of A (FSAL).
 _C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0)
@@ -42,6 +48,54 @@ def dopri5_step(f: Derivative, t: float, y: np.ndarray, h: float) -> np.ndarray:
         if b != 0.0:
             out = out + (h * b) * ki
     return out
+
+
+FloatDerivative = Callable[[float, list[float]], Sequence[float]]
+
+
+@lru_cache(maxsize=8)
+def _scaled_tableau(h: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """(c_i h, the non-zero h a_ij flattened row by row, the non-zero h b_i) for one h."""
+    ch = tuple(c * h for c in _C)
+    ha = tuple(h * aij for row in _A for aij in row)
+    hb = tuple(h * b for b in _B)
+    if any(aij == 0.0 for row in _A for aij in row) or _B[1] != 0.0 or 0.0 in _B[2:]:
+        raise AssertionError("the unrolled stages below assume this tableau's zero pattern")
+    return ch, ha, hb
+
+
+def dopri5_step_floats(f: FloatDerivative, t: float, y: list[float], h: float) -> list[float]:
+    """:func:`dopri5_step` on lists of floats (``f(t, y)`` takes and returns sequences)."""
+    (_, c2, c3, c4, c5, c6), a, (b1, _, b3, b4, b5, b6) = _scaled_tableau(h)
+    k1 = f(t, y)
+    k2 = f(t + c2, [p + a[0] * q1 for p, q1 in zip(y, k1, strict=True)])
+    k3 = f(t + c3, [p + a[1] * q1 + a[2] * q2 for p, q1, q2 in zip(y, k1, k2, strict=True)])
+    k4 = f(
+        t + c4,
+        [
+            p + a[3] * q1 + a[4] * q2 + a[5] * q3
+            for p, q1, q2, q3 in zip(y, k1, k2, k3, strict=True)
+        ],
+    )
+    k5 = f(
+        t + c5,
+        [
+            p + a[6] * q1 + a[7] * q2 + a[8] * q3 + a[9] * q4
+            for p, q1, q2, q3, q4 in zip(y, k1, k2, k3, k4, strict=True)
+        ],
+    )
+    k6 = f(
+        t + c6,
+        [
+            p + a[10] * q1 + a[11] * q2 + a[12] * q3 + a[13] * q4 + a[14] * q5
+            for p, q1, q2, q3, q4, q5 in zip(y, k1, k2, k3, k4, k5, strict=True)
+        ],
+    )
+    # b2 = 0 is skipped, as dopri5_step skips it.
+    return [
+        p + b1 * q1 + b3 * q3 + b4 * q4 + b5 * q5 + b6 * q6
+        for p, q1, q3, q4, q5, q6 in zip(y, k1, k3, k4, k5, k6, strict=True)
+    ]
 
 
 def rk4_step(f: Derivative, t: float, y: np.ndarray, h: float) -> np.ndarray:

@@ -102,19 +102,20 @@ class MotorBank:
 
     def __init__(self, rotor: RotorParams, omega0_radps: ArrayLike | None = None) -> None:
         self.rotor = rotor
-        self._omega = np.zeros(4)
+        self._omega = [0.0, 0.0, 0.0, 0.0]
         self.reset(np.zeros(4) if omega0_radps is None else omega0_radps)
 
     def reset(self, omega_radps: ArrayLike) -> None:
         w = np.asarray(omega_radps, dtype=float)
         if w.shape != (4,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"rotor speeds must be 4 finite non-negative numbers, got {w}")
-        self._omega = np.clip(w, self.rotor.omega_min_radps, self.rotor.omega_max_radps)
+        lo, hi = self.rotor.omega_min_radps, self.rotor.omega_max_radps
+        self._omega = [min(max(a, lo), hi) for a in w.tolist()]
 
     @property
     def omega_radps(self) -> np.ndarray:
         """(4,) current rotor speeds M1..M4, rad/s (a copy)."""
-        return self._omega.copy()
+        return np.array(self._omega)
 
     def saturate(self, omega_cmd_radps: ArrayLike) -> np.ndarray:
         w = np.asarray(omega_cmd_radps, dtype=float)
@@ -124,12 +125,28 @@ class MotorBank:
 
     def step(self, omega_cmd_radps: ArrayLike, dt_s: float) -> np.ndarray:
         """Advance by ``dt_s`` with the command held; return the mean of ω² over the step."""
-        c = self.saturate(omega_cmd_radps)
+        w = np.asarray(omega_cmd_radps, dtype=float)
+        if w.shape != (4,):
+            raise ValueError(f"omega_cmd_radps must be 4 finite numbers, got {w}")
+        return np.array(self.step_floats(w.tolist(), dt_s))
+
+    def step_floats(self, omega_cmd_radps: list[float], dt_s: float) -> list[float]:
+        """:meth:`step` on a list of 4 floats (plain floats are faster on 4 numbers; the
+        operations and their order are those of the array formula, so the bits agree)."""
+        if len(omega_cmd_radps) != 4 or not all(map(math.isfinite, omega_cmd_radps)):
+            raise ValueError(f"omega_cmd_radps must be 4 finite numbers, got {omega_cmd_radps}")
+        lo, hi = self.rotor.omega_min_radps, self.rotor.omega_max_radps
         tau = self.rotor.motor_time_constant_s
         a = math.exp(-dt_s / tau)
-        d = self._omega - c
-        # ∫ (c + d e^{−s/τ})² ds / h, term by term.
         r = tau / dt_s
-        mean_sq = c * c + 2.0 * c * d * r * (1.0 - a) + d * d * (0.5 * r) * (1.0 - a * a)
-        self._omega = c + d * a
+        one_a, half_r, one_aa = 1.0 - a, 0.5 * r, 1.0 - a * a
+        mean_sq = []
+        omega = []
+        for w0, cmd in zip(self._omega, omega_cmd_radps, strict=True):
+            c = min(max(cmd, lo), hi)
+            d = w0 - c
+            # ∫ (c + d e^{−s/τ})² ds / h, term by term.
+            mean_sq.append(c * c + 2.0 * c * d * r * one_a + d * d * half_r * one_aa)
+            omega.append(c + d * a)
+        self._omega = omega
         return mean_sq
