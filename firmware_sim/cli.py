@@ -3,10 +3,12 @@
     firmware-sim [--config FILE] [--vehicle FILE] [--firmware FILE] [--scenario FILE]
                  [--mavlink udpin:127.0.0.1:14540] [--zenoh tcp/127.0.0.1:7447]
                  [--lockstep] [--tlog FILE] [--signing-key FILE] [--duration S]
-                 [--log-level LEVEL]
+                 [--log-dir DIR] [--log-level LEVEL]
     firmware-sim keygen FILE [--force]
 
 Options override the config file (``configs/emulator/default.toml`` unless ``--config``).
+Every run writes ``logs/<run-id>/`` (``--log-dir``; ``''`` for none): the tlog of all MAVLink
+traffic, an MCAP with the true state every control period, and the manifest.
 Logs go to stderr. SIGINT and SIGTERM stop the loop, close the sockets and exit with 0.
 Exit codes: 0 clean stop, 1 runtime failure (e.g. a port in use), 2 bad arguments or config.
 
@@ -41,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", help="write a .tlog of all MAVLink traffic")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (turns signing on)")
     p.add_argument("--duration", type=float, help="stop after this much simulation time, s")
+    p.add_argument(
+        "--log-dir", default="logs",
+        help="write logs/<run-id>/ (tlog, MCAP of the true state, manifest); '' for none",
+    )  # fmt: skip
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -85,6 +91,37 @@ def keygen(argv: list[str]) -> int:
     return 0
 
 
+def _open_run_log(args, cfg):
+    """The emulator's ``logs/<run-id>/``: configs and truth, every packet in the tlog."""
+    import dataclasses
+
+    from groundstation.logbook.run import RunLog
+
+    runlog = RunLog(
+        "emulator",
+        root=args.log_dir,
+        configs={"emulator": dataclasses.asdict(cfg)},
+        extra={"lockstep": cfg.lockstep, "scenario": cfg.scenario},
+        command_line=sys.argv,
+    ).open()
+    runlog.add_json_channel(
+        "/emulator/truth",
+        {
+            "title": "true state at the end of each control period",
+            "type": "object",
+            "properties": {"t_s": {"type": "number"}, "x": {"type": "array"}},
+        },
+    )
+    return runlog
+
+
+def _truth_writer(runlog):
+    def write(t_s: float, x) -> None:
+        runlog.write_json("/emulator/truth", round(t_s * 1e9), {"t_s": t_s, "x": x})
+
+    return write
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["keygen"]:
@@ -115,8 +152,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     from firmware_sim.signing import SigningError
 
+    runlog = _open_run_log(args, cfg) if args.log_dir else None
     try:
         with emu:
+            if runlog is not None:
+                emu.endpoint.on_packet = runlog.write_mavlink
+                emu.on_period = _truth_writer(runlog)
             emu.run(stop, duration_s=args.duration)
     except SigningError as exc:
         log.error("%s", exc)
@@ -124,6 +165,11 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         log.error("cannot run the emulator: %s", exc)
         return 1
+    finally:
+        if runlog is not None:
+            runlog.extra["periods"] = emu.periods
+            runlog.close()
+            log.info("run log: %s", runlog.dir)
     ep = emu.endpoint
     rejected = {r.value: n for r, n in ep.counters.items()}
     rejected |= {r.value: n for r, n in emu.core.commander.rejected.items()}

@@ -288,6 +288,9 @@ class Emulator:
         self.mocap: MocapPublisher | None = None
         self.periods = 0
         """Control periods run so far."""
+        self.on_period = None
+        """``on_period(t_s, x)`` after every control period with the true state (the run
+        log's ground truth); must be quick."""
 
     def open(self) -> Emulator:
         try:
@@ -362,6 +365,8 @@ class Emulator:
                 for _ in range(n):
                     core.step(None, on_tick=self._emit)
                     self.periods += 1
+                    if self.on_period is not None:
+                        self.on_period(core.t_s, core._x)
             return
         while not stop.is_set() and core.t_s < end - 1e-9:
             ep.poll(core.t_s, core._x)
@@ -370,6 +375,8 @@ class Emulator:
             self._emit()
             if core.ticks % core.ticks_per_period == 0:
                 self.periods += 1
+                if self.on_period is not None:
+                    self.on_period(core.t_s, core._x)
             self.clock.sleep_until(core.t_s)
 
     def _wait_for_mocap_subscriber(self, stop: threading.Event) -> None:

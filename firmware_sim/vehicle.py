@@ -61,12 +61,11 @@ import math
 import os
 import select
 import socket
-import struct
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Annotated, BinaryIO
+from typing import Annotated
 
 import numpy as np
 from pydantic import Field
@@ -97,7 +96,6 @@ __all__ = [
     "Reject",
     "TelemetryRates",
     "TelemetryScheduler",
-    "TlogWriter",
     "VehicleSnapshot",
     "Verdict",
     "parse_address",
@@ -538,30 +536,6 @@ def setpoint_from_mavlink(msg) -> OffboardSetpoint | Reject:
     )
 
 
-class TlogWriter:
-    """A QGroundControl/MAVProxy ``.tlog``: records of 8-byte big-endian µs (Unix) + packet."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self._fh: BinaryIO | None = None
-
-    def open(self) -> TlogWriter:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("ab")
-        return self
-
-    def write(self, packet: bytes, t_unix_s: float | None = None) -> None:
-        if self._fh is None:
-            return
-        t = time.time() if t_unix_s is None else t_unix_s
-        self._fh.write(struct.pack(">Q", int(t * 1e6)) + bytes(packet))
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-
 @config_dataclass(config=STRICT)
 class LinkParams:
     """The MAVLink endpoint (``[link]``)."""
@@ -632,7 +606,10 @@ class MavlinkEndpoint:
         self.gcs_address: tuple[str, int] | None = None
         self._sock: socket.socket | None = None
         self._poller = None
-        self._tlog = TlogWriter(params.tlog) if params.tlog else None
+        self._tlog = None
+        self.on_packet: Callable[[bytes], object] | None = None
+        """Called with every packet sent and every valid packet received (signatures
+        stripped), e.g. a run log's ``write_mavlink``; ``link.tlog`` adds a plain tlog."""
         self._next_heartbeat_wall_s = 0.0
         self._parser = mavlink.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
@@ -669,8 +646,10 @@ class MavlinkEndpoint:
         self._sock = sock
         self._poller = select.poll()  # made once: the lockstep loop waits on it every period
         self._poller.register(sock, select.POLLIN)
-        if self._tlog is not None:
-            self._tlog.open()
+        if self.params.tlog:
+            from groundstation.logbook.tlog import TlogWriter  # the one tlog writer
+
+            self._tlog = TlogWriter(self.params.tlog).open()
         return self
 
     def close(self) -> None:
@@ -680,6 +659,7 @@ class MavlinkEndpoint:
             self._sock = None
         if self._tlog is not None:
             self._tlog.close()
+            self._tlog = None
 
     def __enter__(self) -> MavlinkEndpoint:
         return self.open()
@@ -755,10 +735,10 @@ class MavlinkEndpoint:
             self.gcs_address = addr  # the first valid frame's source becomes the GCS
         if valid:
             self._gcs_heard_wall_s = time.monotonic()
-        if self._tlog is not None:
+        if self._tlog is not None or self.on_packet is not None:
             for m in msgs:
                 if m is not None and _is_valid(m):
-                    self._tlog.write(self._loggable(m.get_msgbuf()))
+                    self._log_packet(m.get_msgbuf())
         n = 0
         for m in msgs:
             if m is None or not _is_valid(m):
@@ -798,6 +778,13 @@ class MavlinkEndpoint:
         p.expected_length = mavlink.HEADER_LEN_V1 + 2
         p.have_prefix_error = False
         return msgs
+
+    def _log_packet(self, frame: bytes) -> None:
+        frame = self._loggable(frame)
+        if self._tlog is not None:
+            self._tlog.write(frame)
+        if self.on_packet is not None:
+            self.on_packet(frame)
 
     def _loggable(self, frame: bytes) -> bytes:
         return strip_signature(frame) if self.signing is not None else frame
@@ -904,8 +891,8 @@ class MavlinkEndpoint:
     def _send(self, msg) -> None:
         buf = msg.pack(self._out)
         self.sent[msg.get_type()] += 1
-        if self._tlog is not None:
-            self._tlog.write(self._loggable(buf))
+        if self._tlog is not None or self.on_packet is not None:
+            self._log_packet(buf)
         if self._sock is not None and self.gcs_address is not None:
             try:
                 self._sock.sendto(buf, self.gcs_address)

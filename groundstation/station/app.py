@@ -42,8 +42,15 @@ def start_emulator(
     config: str | None = None,
     extra: list[str] | None = None,
     log_path: Path | None = None,
+    signing_key_file: str | Path | None = None,
+    run_log_dir: str | Path | None = None,
 ) -> subprocess.Popen:
-    """``firmware-sim`` as a child process on the given loopback ports."""
+    """``firmware-sim`` as a child process on the given loopback ports.
+
+    ``run_log_dir``: where the emulator writes its ``<run-id>/`` (None: no run log).
+
+    ``signing_key_file``: turn MAVLink 2 signing on with this key (``--signing-key``).
+    """
     cmd = [
         sys.executable,
         "-m",
@@ -61,6 +68,9 @@ def start_emulator(
         cmd += ["--scenario", scenario]
     if lockstep:
         cmd.append("--lockstep")
+    if signing_key_file:
+        cmd += ["--signing-key", str(signing_key_file)]
+    cmd += ["--log-dir", str(run_log_dir) if run_log_dir is not None else ""]
     cmd += extra or []
     stderr = open(log_path, "wb") if log_path is not None else subprocess.DEVNULL
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)

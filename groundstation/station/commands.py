@@ -149,14 +149,21 @@ def cmd_demo(args) -> int:
         mavlink_port=mport,
     )
     Path(args.log_dir).mkdir(parents=True, exist_ok=True)
-    emu_log = Path(args.log_dir) / f"emulator-{time.strftime('%Y%m%d-%H%M%S')}.log"
+    emu_log = Path(args.log_dir) / f"emulator-{time.strftime('%Y%m%d-%H%M%S')}.stderr"
     attach = first_payload_time_s(scenario)
     payload = f"; scenario {scenario}" + (f", payload at {attach:g} s" if attach else "")
     print(
         f"L1-KNODE-MPC SITL demo: {cfg.controller} flies {cfg.mission.trajectory}{payload} "
         f"({'lockstep' if args.lockstep else 'realtime'}). Ctrl-C lands and stops."
     )
-    proc = start_emulator(mport, zport, scenario=scenario, lockstep=args.lockstep, log_path=emu_log)
+    proc = start_emulator(
+        mport,
+        zport,
+        scenario=scenario,
+        lockstep=args.lockstep,
+        log_path=emu_log,
+        run_log_dir=args.log_dir,
+    )
     try:
         wait_for_port_owner(proc)
         emu_cfg = dataclasses.replace(load_emulator_config("default"), scenario=scenario)
@@ -166,7 +173,7 @@ def cmd_demo(args) -> int:
     finally:
         stop_process(proc)
     print(summary.text())
-    print(f"log                   {log_dir} (emulator: {emu_log})")
+    print(f"log                   {log_dir} (the emulator's run is beside it; stderr {emu_log})")
     return 0 if summary.landed else 1
 
 
