@@ -99,6 +99,7 @@ __all__ = [
     "VehicleSnapshot",
     "Verdict",
     "parse_address",
+    "parse_datagram",
     "setpoint_from_mavlink",
     "specific_force_body",
 ]
@@ -520,6 +521,29 @@ def parse_address(spec: str) -> tuple[str, str, int]:
     return kind, host, port
 
 
+def parse_datagram(parser, data: bytes) -> list:
+    """The frames of one UDP datagram (None for each bad or truncated one), with ``parser``
+    (a ``mavlink.MAVLink``) reset afterwards: a sender puts whole frames in a datagram, so
+    leftovers must never swallow the next datagram. Both ends of the link parse this way."""
+    if not data or (
+        data[0] != mavlink.PROTOCOL_MARKER_V2 and data[0] != mavlink.PROTOCOL_MARKER_V1
+    ):
+        # A datagram that does not start with a frame is garbage; rejecting it here spares
+        # pymavlink's byte-by-byte resynchronisation.
+        return [None]
+    try:
+        msgs = parser.parse_buffer(data) or []
+    except Exception:
+        msgs = [None]
+    if parser.buf_len() > 0:
+        msgs.append(None)  # a truncated frame at the end of the datagram
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+    return msgs
+
+
 def setpoint_from_mavlink(msg) -> OffboardSetpoint | Reject:
     """SET_POSITION_TARGET_LOCAL_NED -> an ENU :class:`OffboardSetpoint` (or why not)."""
     if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
@@ -761,23 +785,7 @@ class MavlinkEndpoint:
         )
 
     def _parse(self, data: bytes) -> list:
-        if data[0] != mavlink.PROTOCOL_MARKER_V2 and data[0] != mavlink.PROTOCOL_MARKER_V1:
-            # A sender puts whole frames in a datagram, so one that does not start with a
-            # frame is garbage; rejecting it here spares pymavlink's byte-by-byte resync.
-            return [None]
-        p = self._parser
-        try:
-            msgs = p.parse_buffer(data) or []
-        except Exception:
-            msgs = [None]
-        if p.buf_len() > 0:
-            msgs.append(None)  # a truncated frame at the end of the datagram
-        # A UDP datagram holds whole frames: never let leftovers swallow the next datagram.
-        p.buf = bytearray()
-        p.buf_index = 0
-        p.expected_length = mavlink.HEADER_LEN_V1 + 2
-        p.have_prefix_error = False
-        return msgs
+        return parse_datagram(self._parser, data)
 
     def _log_packet(self, frame: bytes) -> None:
         frame = self._loggable(frame)
