@@ -25,7 +25,7 @@ from groundstation.models.knode_layout import (
     residual_casadi_function,
     unpack_theta,
 )
-from groundstation.models.nominal import NominalParams, quadrotor_xdot, torch_ops
+from groundstation.models.nominal import CASADI, NominalParams, quadrotor_xdot, torch_ops
 
 NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 OPS = torch_ops()
@@ -33,6 +33,10 @@ OPS = torch_ops()
 
 def f_nominal(x, u):
     return quadrotor_xdot(x, u, NOMINAL, OPS)
+
+
+def f_casadi(x, u):
+    return quadrotor_xdot(x, u, NOMINAL, CASADI)
 
 
 def random_theta(layout: KnodeLayout, rng: np.random.Generator) -> np.ndarray:
@@ -117,7 +121,7 @@ def test_relearning_lowers_the_prediction_error_on_coming_data():
     torch.set_num_threads(1)
     data = synthetic_flight(duration_s=2.0, true_mass_kg=0.04, seed=4)  # 50 Hz
     cfg = load_online_config("online_sim")
-    learner = OnlineLearner(None, f_nominal, cfg)
+    learner = OnlineLearner(None, f_nominal, cfg, nominal_casadi=f_casadi)
     zero = learner.latest_theta().copy()
     per = round(cfg.window_s / data.dt_s)  # samples per update
     results, gains = [], []
@@ -157,7 +161,9 @@ def test_relearning_on_top_of_an_offline_model_absorbs_a_payload():
         synthetic_flight(duration_s=10.0, seed=1), f_nominal, cfg, cfg.layout(), nominal=NOMINAL
     )
     flight = synthetic_flight(duration_s=2.0, true_mass_kg=0.05, seed=4)
-    learner = OnlineLearner(base, f_nominal, load_online_config("online_sim"))
+    learner = OnlineLearner(
+        base, f_nominal, load_online_config("online_sim"), nominal_casadi=f_casadi
+    )
     before = learner.latest_theta().copy()
     gains = []
     for k in range(len(flight) - 11):
@@ -256,6 +262,7 @@ def test_online_configs_load():
     for cfg in (sim, gs):
         assert cfg.window_s == 0.15 and cfg.epochs == 80 and cfg.cascade_len == 3
     assert (sim.model_kind, gs.model_kind) == ("full", "accel")
+    assert sim.trainer == "casadi"  # the study's flights use the compiled trainer
     learner = OnlineLearner(None, lambda x, u: x, gs, seed=5)
     assert learner.combined_layout == layout_for("accel", 3 * gs.hidden_per_block)
     assert learner.config.seed == 5

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import json
 
 import pytest
 
-from groundstation.experiments.study import CSV_COLUMNS, read_rows, run_sim_study
+from groundstation.control.controllers import build_controller
+from groundstation.experiments.study import (
+    CSV_COLUMNS,
+    flight_key,
+    flight_specs,
+    load_study_config,
+    read_rows,
+    run_sim_study,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +42,9 @@ def test_quick_profile_writes_the_documented_schema(quick_run):
     assert "mpc" in on_disk["improvement_of_l1_knode_mpc_int"]
     assert (out / "fig3.png").stat().st_size > 10_000
     assert summary["flights"] == 12
+    # Each of the 2 grid points has exactly one best controller.
+    assert sum(on_disk["lowest_at_grid_points"]["case2"].values()) == 2
+    assert all(int(r["fallbacks"]) == 0 for r in rows)  # lockstep budget: no overruns
 
 
 def test_resume_skips_finished_flights(quick_run):
@@ -57,3 +69,17 @@ def test_ray_executor_gives_the_same_rows(quick_run, tmp_path):
     assert local.keys() == remote.keys()
     for key, row in local.items():
         assert float(row["rmse_m"]) == float(remote[key]["rmse_m"])
+
+
+def test_study_budget_reaches_the_mpc_and_the_flight_key(tmp_path):
+    """The lockstep budget of the study config is what the flights' MPCs use, and is hashed."""
+    cfg = load_study_config("sim_fig3")
+    assert cfg.mpc_budget_s is not None and cfg.mpc_budget_s >= 1.0
+    spec = flight_specs(cfg, quick=True, knode_path=str(tmp_path / "m.json"))[0]
+    assert spec.mpc_budget_s == cfg.mpc_budget_s
+    (tmp_path / "m.json").write_text("{}")
+    other = dataclasses.replace(spec, mpc_budget_s=0.02)
+    assert flight_key(spec) != flight_key(other)
+    ctrl = build_controller("mpc", mpc_budget_s=7.5)
+    assert ctrl.mpc.config.budget_s == 7.5
+    assert build_controller("mpc").mpc.config.budget_s == 0.02  # configs/mpc/full_rti.toml

@@ -20,6 +20,7 @@ a new kind of part, a new entry in :data:`MODEL_KINDS` or :data:`L1_MODES`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal, Protocol
@@ -250,6 +251,7 @@ def build_controller(
     seed: int = 0,
     mpc: str | Path | None = None,
     online_synchronous: bool = True,
+    mpc_budget_s: float | None = None,
 ) -> KnodeL1MpcController:
     """Build a controller from its config; ``knode`` is needed for the learned models.
 
@@ -258,11 +260,15 @@ def build_controller(
     ``online_synchronous``: the online learner trains inside the step when a window completes
     (in-process simulation, as the authors' simulator paused for each model); pass False for a
     realtime loop, where it trains in a background thread.
+    ``mpc_budget_s`` overrides the MPC config's wall-clock budget per step (a lockstep study
+    passes a large one, so that its results do not depend on the machine's load).
     """
     if not isinstance(config, ControllerConfig):
         config = load_controller_config(config)
     nominal = load_nominal(config.nominal)
     mpc_config = load_mpc_config(mpc if mpc is not None else config.mpc)
+    if mpc_budget_s is not None:
+        mpc_config = dataclasses.replace(mpc_config, budget_s=mpc_budget_s)
 
     if config.model == "knode" and knode is None:
         raise ConfigError(f"controller '{config.name}': model 'knode' needs a trained KNODE model")
@@ -274,7 +280,7 @@ def build_controller(
         layout, theta = None, None
     elif config.model == "online":
         from groundstation.learning.online import OnlineLearner, load_online_config
-        from groundstation.models.nominal import quadrotor_xdot, torch_ops
+        from groundstation.models.nominal import CASADI, quadrotor_xdot, torch_ops
 
         ops = torch_ops()
         learner = OnlineLearner(
@@ -283,6 +289,7 @@ def build_controller(
             load_online_config(config.online),
             seed=seed,
             synchronous=online_synchronous,
+            nominal_casadi=lambda x, u: quadrotor_xdot(x, u, nominal, CASADI),
         )
         if not online_synchronous:
             learner.start()

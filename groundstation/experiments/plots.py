@@ -64,13 +64,15 @@ def plot_fig3(rows: list[dict], out_dir: str | Path) -> list[Path]:
             ax.set_xlabel("reference speed [m/s]")
             ax.set_ylabel("position RMSE [m]")
             ax.grid(True, alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
+    # One legend for all panels, below them, so that no panel's lines are hidden.
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(controllers), fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     p1 = out / "fig3.png"
     fig.savefig(p1, dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = plt.subplots(figsize=(9.5, 3.5))
     width = 0.8 / max(len(controllers), 1)
     x = np.arange(len(cases))
     for k, ctrl in enumerate(controllers):
@@ -87,7 +89,7 @@ def plot_fig3(rows: list[dict], out_dir: str | Path) -> list[Path]:
     ax.set_xticks(x + width * (len(controllers) - 1) / 2, cases)
     ax.set_ylabel("mean position RMSE [m]")
     ax.set_title("Simulation study: mean RMSE over shapes, radii and speeds")
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
     p2 = out / "fig3_means.png"

@@ -69,6 +69,10 @@ class SimStudyConfig:
     """A representative subset for CI (``--quick``)."""
     quick_duration_s: PositiveFloat
     quick_seeded_runs: Annotated[int, Field(ge=1)] = 1
+    mpc_budget_s: PositiveFloat | None = None
+    """Wall-clock budget per MPC step in the study's flights, s (None: each MPC config's own).
+    The in-process loop is lockstep, so a solve that overruns a realtime budget costs no
+    simulated time; a large budget keeps the results independent of the machine's load."""
 
 
 def load_study_config(name_or_path: str | Path) -> SimStudyConfig:
@@ -90,6 +94,7 @@ class FlightSpec:
     height_m: float
     ramp_s: float
     knode_path: str
+    mpc_budget_s: float | None = None
 
 
 CSV_COLUMNS = [
@@ -175,6 +180,7 @@ def flight_specs(cfg: SimStudyConfig, *, quick: bool, knode_path: str) -> list[F
                                     height_m=float(cfg.height_m),
                                     ramp_s=float(cfg.ramp_s),
                                     knode_path=knode_path,
+                                    mpc_budget_s=cfg.mpc_budget_s,
                                 )
                             )
     return specs
@@ -226,7 +232,7 @@ def run_flight_spec(spec: FlightSpec, key: str, commit: str) -> dict:
             ramp_s=spec.ramp_s,
         )
     )
-    ctrl = build_controller(spec.controller, knode, seed=spec.seed)
+    ctrl = build_controller(spec.controller, knode, seed=spec.seed, mpc_budget_s=spec.mpc_budget_s)
     try:
         r = run_flight(
             ctrl,
@@ -433,6 +439,16 @@ def summarise(rows: list[dict], cfg: SimStudyConfig, *, quick: bool, knode_path:
         case: min(grid.controllers, key=lambda c, case=case: mean_rmse[c][case])
         for case in [*grid.cases, "overall"]
     }
+    # How often each controller is the best at a single grid point (the paper: Int
+    # "consistently lower RMSEs across all test cases, at different speeds and radii").
+    wins: dict[str, dict[str, int]] = {
+        case: dict.fromkeys(grid.controllers, 0) for case in grid.cases
+    }
+    points = {p[1:] for p in point_mean}
+    for point in points:
+        here = {c: point_mean[(c, *point)] for c in grid.controllers if (c, *point) in point_mean}
+        if len(here) == len(grid.controllers):
+            wins[point[0]][min(here, key=here.get)] += 1
     return {
         "study": cfg.name,
         "quick": quick,
@@ -443,6 +459,8 @@ def summarise(rows: list[dict], cfg: SimStudyConfig, *, quick: bool, knode_path:
         "mean_rmse": mean_rmse,
         "improvement_of_l1_knode_mpc_int": improvement,
         "lowest_mean_rmse": lowest,
+        "lowest_at_grid_points": wins,
+        "flight_wall_s_total": float(sum(float(r["wall_s"]) for r in rows)),
         "paper": {
             "l1_knode_mpc_int_mean_rmse_m": 0.2,
             "l1_knode_mpc_int_min_improvement": 0.181,

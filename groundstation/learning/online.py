@@ -24,8 +24,18 @@ a daemon thread (:meth:`start` / :meth:`stop`), or synchronously: :meth:`update_
 ``synchronous=True`` where ``add_sample`` itself trains when a window completes (lockstep
 simulation). The thread shares the GIL with the loop: the loop is slowed by torch's Python
 overhead while an update runs, but never waits for one to finish (measured here: loop-side
-``add_sample`` + ``latest_theta`` median 51 µs, max 4 ms, the GIL switch interval; one update
-of 80 epochs on a 0.15 s window about 0.3–0.45 s on one core).
+``add_sample`` + ``latest_theta`` median 51 µs, max 4 ms, the GIL switch interval).
+
+Two trainers do the same update (``trainer`` in the config): ``"torch"``, the reference,
+through :func:`groundstation.learning.train.fit` and torchdiffeq (80 epochs on a 0.15 s
+window at 50 Hz: about 0.4 s on one core, almost all of it Python and autograd overhead), and
+``"casadi"``, the new block's loss gradient compiled to C
+(:mod:`groundstation.learning.online_casadi`; the same update in 11–18 ms, agreeing with
+the torch trainer to rounding). The compiled trainer needs the nominal model in CasADi form
+(``nominal_casadi``) and the ``rk4`` solver. Its one CasADi call per update holds the GIL, so
+in a background thread it stalls the loop once per window for that long (measured: 6 ms on
+an idle core, up to 80 ms on an overloaded machine), where the torch trainer slows the loop
+for the whole 0.4 s instead.
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
 from firmware_sim.config import STRICT, find_config, load_toml
+from groundstation.learning.online_casadi import AdamSettings, BlockTrainer, CasadiXdot
 from groundstation.learning.train import SOLVERS, TorchXdot, fit, step
 from groundstation.models.knode import INPUT_GROUPS, MODEL_KINDS, KnodeModel, KnodeResidual
 from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
@@ -100,6 +111,15 @@ class OnlineConfig:
     """Floor of a block's out_scale, state-derivative units."""
     torch_threads: PositiveInt = 1
     """torch intra-op threads, set by :meth:`OnlineLearner.start` (process-wide in torch)."""
+    trainer: Literal["torch", "casadi"] = "torch"
+    """``torch``: train.fit through torchdiffeq (the reference); ``casadi``: the same update
+    with a compiled gradient (:mod:`groundstation.learning.online_casadi`), about 30x faster;
+    needs ``solver = "rk4"`` and the learner's ``nominal_casadi``."""
+    codegen: bool = True
+    """Compile the casadi trainer's functions with the C compiler (cached); False: CasADi's
+    virtual machine (slower, no compiler needed)."""
+    codegen_flags: tuple[str, ...] = ("-O2",)
+    """Compiler flags of the casadi trainer's library."""
 
 
 def load_online_config(name_or_path: str | Path) -> OnlineConfig:
@@ -178,7 +198,8 @@ class OnlineLearner:
     ``config.seed``. ``synchronous=True`` is for lockstep simulation, where no thread runs:
     :meth:`add_sample` itself trains and publishes as soon as a window is complete (blocking
     the simulated loop costs no simulated time); new weights are then used from the next
-    control step on.
+    control step on. ``nominal_casadi`` is the same nominal f in CasADi form, needed by
+    ``trainer = "casadi"``.
     """
 
     def __init__(
@@ -189,6 +210,7 @@ class OnlineLearner:
         *,
         seed: int | None = None,
         synchronous: bool = False,
+        nominal_casadi: CasadiXdot | None = None,
     ):
         if seed is not None:
             config = dataclasses.replace(config, seed=seed)
@@ -220,6 +242,33 @@ class OnlineLearner:
             self._base_net = None
         self._odeint_kwargs = SOLVERS[config.solver](config)
         self._blocks: deque[KnodeResidual] = deque(maxlen=config.cascade_len)
+        self._trainer: BlockTrainer | None = None
+        if config.trainer == "casadi":
+            if nominal_casadi is None:
+                raise ValueError(
+                    "online trainer 'casadi' needs the nominal model in CasADi form: pass "
+                    'nominal_casadi=..., or set trainer = "torch" in the online config'
+                )
+            if config.solver != "rk4":
+                raise ValueError(
+                    f"online trainer 'casadi' integrates with rk4 only, config has solver "
+                    f"'{config.solver}' (use trainer = \"torch\" for it)"
+                )
+            # The offline model and the older blocks, folded into one network per update.
+            self._frozen_layout = KnodeLayout(
+                hidden=max(1, base_hidden + (config.cascade_len - 1) * config.hidden_per_block),
+                n_in=n_in,
+                n_out=n_out,
+            )
+            self._trainer = BlockTrainer(
+                nominal_casadi,
+                self._frozen_layout,
+                self._block_layout,
+                config.substeps,
+                codegen=config.codegen,
+                codegen_flags=config.codegen_flags,
+            )
+            self._zero_block = KnodeResidual(self._block_layout).theta()  # d ≡ 0
         self._n_trained = 0
         self._queue: queue.Queue[tuple[float, np.ndarray, np.ndarray]] = queue.Queue(
             maxsize=config.queue_size
@@ -342,7 +391,7 @@ class OnlineLearner:
     def _window_ready(self) -> bool:
         return self._new_since_update >= self.config.window_s - 1e-9
 
-    def _window(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Transitions (x_k, u_k, Δt_k, x_{k+1}): the latest contiguous ones adding up to at
         least window_s (all the data since the previous update, in steady state)."""
         items = list(self._samples)
@@ -353,8 +402,8 @@ class OnlineLearner:
                 break
             x0.append(xa), u.append(ua), dt.append(tb - ta), x1.append(xb)
             total += tb - ta
-        T = lambda a: torch.tensor(np.array(a[::-1]), dtype=torch.float64)  # noqa: E731
-        return T(x0), T(u), T(dt), T(x1)
+        A = lambda a: np.array(a[::-1], dtype=np.float64)  # noqa: E731
+        return A(x0), A(u), A(dt), A(x1)
 
     def _cascade_rhs(self, blocks: list[KnodeResidual]) -> TorchXdot:
         weights = [float(w) for w in cascade_weights(len(blocks), self.config.cascade_tau)]
@@ -377,44 +426,12 @@ class OnlineLearner:
             self._new_since_update = 0.0
             if x0.shape[0] == 0:
                 raise RuntimeError("online window has no usable transitions (all gaps)")
-            kw = self._odeint_kwargs
             old = list(self._blocks)[-(cfg.cascade_len - 1) :] if cfg.cascade_len > 1 else []
-            with torch.no_grad():
-                rate = (x1 - step(self._cascade_rhs(old), x0, u, dt, kw)) / dt[:, None]
-            out_scale = np.maximum(rate.pow(2).mean(0).sqrt().numpy(), cfg.out_scale_floor)
-            if self._base is not None:
-                in_mean, in_std = self._norm["in_mean"], self._norm["in_std"]
+            loss_scale = np.maximum(np.sqrt(self._inc_sq_sum / max(self._inc_count, 1)), 1e-9)
+            if self._trainer is None:
+                new, loss_before, loss_after = self._train_torch(old, x0, u, dt, x1, loss_scale)
             else:
-                xu = torch.cat([x0, u], dim=1).numpy()
-                std = xu.std(0)
-                for g in INPUT_GROUPS.get(self._kind, []):  # as offline: one std per group
-                    std[g] = np.sqrt(np.mean(std[g] ** 2))
-                in_mean, in_std = xu.mean(0), np.maximum(std, cfg.std_floor)
-            gen = torch.Generator().manual_seed(cfg.seed + self._n_trained)
-            new = KnodeResidual.initialised(self._block_layout, in_mean, in_std, out_scale, gen)
-            loss_scale = torch.tensor(
-                np.maximum(np.sqrt(self._inc_sq_sum / max(self._inc_count, 1)), 1e-9),
-                dtype=torch.float64,
-            )
-            blocks = [*old, new]
-            with torch.no_grad():
-                pred = step(self._cascade_rhs(blocks), x0, u, dt, kw)
-                loss_before = float(torch.mean(((pred - x1) / loss_scale) ** 2))
-            history = fit(
-                new,
-                lambda _net: self._cascade_rhs(blocks),
-                torch.stack([x0, x1], dim=1),
-                u[:, None],
-                dt[:, None],
-                loss_scale,
-                epochs=cfg.epochs,
-                batch_size=x0.shape[0],
-                lr=cfg.lr,
-                weight_decay=cfg.weight_decay,
-                odeint_kwargs=kw,
-                generator=gen,
-            )
-            loss_after = history[-1]
+                new, loss_before, loss_after = self._train_casadi(old, x0, u, dt, x1, loss_scale)
             if not math.isfinite(loss_after):
                 raise RuntimeError("online KNODE update diverged; keeping the previous model")
             new.requires_grad_(False)
@@ -427,6 +444,90 @@ class OnlineLearner:
                 version = self._version
             self.last_result = UpdateResult(version, int(x0.shape[0]), loss_before, loss_after)
             return self.last_result
+
+    def _new_block(
+        self, x0: np.ndarray, u: np.ndarray, out_scale: np.ndarray
+    ) -> tuple[KnodeResidual, torch.Generator]:
+        """The untrained block (d ≡ 0) and the generator that seeded it."""
+        cfg = self.config
+        if self._base is not None:
+            in_mean, in_std = self._norm["in_mean"], self._norm["in_std"]
+        else:
+            xu = np.concatenate([x0, u], axis=1)
+            std = xu.std(0)
+            for g in INPUT_GROUPS.get(self._kind, []):  # as offline: one std per group
+                std[g] = np.sqrt(np.mean(std[g] ** 2))
+            in_mean, in_std = xu.mean(0), np.maximum(std, cfg.std_floor)
+        gen = torch.Generator().manual_seed(cfg.seed + self._n_trained)
+        new = KnodeResidual.initialised(self._block_layout, in_mean, in_std, out_scale, gen)
+        return new, gen
+
+    def _out_scale(self, x1: np.ndarray, pred: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """RMS of what the older cascade leaves unexplained, per state (the new block's
+        output scale, as offline)."""
+        rate = (x1 - pred) / dt[:, None]
+        return np.maximum(np.sqrt(np.mean(rate**2, axis=0)), self.config.out_scale_floor)
+
+    def _train_torch(self, old, x0, u, dt, x1, loss_scale):
+        cfg, kw = self.config, self._odeint_kwargs
+        T = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+        x0_t, u_t, dt_t, x1_t = T(x0), T(u), T(dt), T(x1)
+        with torch.no_grad():
+            pred = step(self._cascade_rhs(old), x0_t, u_t, dt_t, kw).numpy()
+        new, gen = self._new_block(x0, u, self._out_scale(x1, pred, dt))
+        blocks = [*old, new]
+        scale_t = T(loss_scale)
+        with torch.no_grad():
+            pred = step(self._cascade_rhs(blocks), x0_t, u_t, dt_t, kw)
+            loss_before = float(torch.mean(((pred - x1_t) / scale_t) ** 2))
+        history = fit(
+            new,
+            lambda _net: self._cascade_rhs(blocks),
+            torch.stack([x0_t, x1_t], dim=1),
+            u_t[:, None],
+            dt_t[:, None],
+            scale_t,
+            epochs=cfg.epochs,
+            batch_size=x0.shape[0],
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            odeint_kwargs=kw,
+            generator=gen,
+        )
+        return new, loss_before, history[-1]
+
+    def _frozen_theta(self, old: list[KnodeResidual], n_blocks: int) -> np.ndarray:
+        """θ of the frozen layout: base + the ``old`` blocks weighted as the oldest of a
+        cascade of ``n_blocks``."""
+        weights = cascade_weights(n_blocks, self.config.cascade_tau)[: len(old)]
+        base = (self._base.layout, self._base.theta) if self._base is not None else None
+        return combine_cascade(
+            self._frozen_layout,
+            base,
+            [(self._block_layout, b.theta()) for b in old],
+            weights,
+            self.config.hidden_per_block,
+            self._norm,
+        )
+
+    def _train_casadi(self, old, x0, u, dt, x1, loss_scale):
+        cfg, trainer = self.config, self._trainer
+        # As the torch path: the older cascade on its own sets the new block's output scale.
+        pred = trainer.predict(self._zero_block, self._frozen_theta(old, len(old)), x0, u, dt)
+        new, _ = self._new_block(x0, u, self._out_scale(x1, pred, dt))
+        theta, history = trainer.train(
+            new.theta(),
+            self._frozen_theta(old, len(old) + 1),
+            x0,
+            u,
+            dt,
+            x1,
+            loss_scale,
+            epochs=cfg.epochs,
+            adam=AdamSettings(lr=cfg.lr, weight_decay=cfg.weight_decay),
+        )
+        # The new block starts at d ≡ 0, so the first epoch's loss is the loss before.
+        return KnodeResidual.from_theta(self._block_layout, theta), history[0], history[-1]
 
     def _combined_theta(self) -> np.ndarray:
         blocks = [(self._block_layout, b.theta()) for b in self._blocks]

@@ -1,0 +1,280 @@
+"""One online KNODE update, compiled: the new block's loss gradient in generated C, Adam in NumPy.
+
+The same maths as the torch path of :class:`~groundstation.learning.online.OnlineLearner`
+(``train.fit`` through torchdiffeq), only faster: a window of 8 transitions is so small that
+torch spends its time in Python and autograd bookkeeping (about 5 ms per epoch, 0.4 s per
+80-epoch update), while the arithmetic is about 0.3 Mflop per epoch. Here the per-transition
+loss and its gradient with respect to the new block's θ are one CasADi SX expression,
+compiled once with gcc and cached (:mod:`groundstation.control.codegen`), and evaluated for
+all transitions of the window in one call.
+
+For a transition ``(x_k, u_k, Δt_k, x_{k+1})`` the model is
+
+    ẋ = f(x, u) + d_frozen(x, u) + d_new(x, u)
+
+with ``f`` the nominal model (its CasADi form, the same definition the MPC uses),
+``d_frozen`` the offline model and the older cascade blocks already weighted and folded into
+one network (:func:`~groundstation.learning.online.combine_cascade`, exact), and ``d_new``
+the block being trained. One step of torchdiffeq's ``"rk4"`` method, which is Kutta's 3/8
+rule, integrates it over ``τ ∈ [0, 1]`` with the right-hand side scaled by ``Δt_k`` (as
+:func:`groundstation.learning.train.step` does). The loss is
+``mean_k,i ((x̂_{k+1,i} − x_{k+1,i}) / s_i)²`` and Adam is torch's (coupled L2 on W1 and W2
+only, biases free, β = (0.9, 0.999), ε = 1e-8), full batch, so the result agrees with the
+torch path to rounding (``tests/test_online_casadi.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from groundstation.control.codegen import compile_functions
+from groundstation.models.knode_layout import KnodeLayout, residual_casadi_function
+
+__all__ = ["AdamSettings", "BlockTrainer", "CasadiXdot", "kutta38_step"]
+
+#: The nominal model in CasADi: ``f(x SX (n,), u SX (m,)) -> SX (n,)``.
+CasadiXdot = Callable[[ca.SX, ca.SX], ca.SX]
+
+_TRAINED = ("W1", "b1", "W2", "b2")
+_DECAYED = ("W1", "W2")
+
+
+@dataclass(frozen=True)
+class AdamSettings:
+    """torch.optim.Adam's settings as ``train.fit`` uses them (amsgrad off, constant lr)."""
+
+    lr: float
+    weight_decay: float
+    """Coupled L2 (added to the gradient) on W1 and W2; biases get none."""
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+
+
+def kutta38_step(rhs: Callable, x, dt, substeps: int):
+    """torchdiffeq's ``rk4`` (Kutta's 3/8 rule) over τ ∈ [0, 1] of ``dx/dτ = dt · rhs(x)``.
+
+    ``substeps`` equal τ-steps, as torchdiffeq's ``step_size = 1 / substeps`` grid (exact for
+    1, 2, 4, …; other counts differ from torchdiffeq's grid only in the last step's rounding).
+    Works on anything with + and * (CasADi SX, numpy, torch).
+    """
+    h = 1.0 / substeps
+    third = 1.0 / 3.0
+    for _ in range(substeps):
+        k1 = dt * rhs(x)
+        k2 = dt * rhs(x + h * k1 * third)
+        k3 = dt * rhs(x + h * (k2 - k1 * third))
+        k4 = dt * rhs(x + h * (k1 - k2 + k3))
+        x = x + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
+    return x
+
+
+def _segments(layout: KnodeLayout) -> dict[str, slice]:
+    out, k = {}, 0
+    for name, shape in layout.shapes.items():
+        n = int(np.prod(shape))
+        out[name] = slice(k, k + n)
+        k += n
+    return out
+
+
+class BlockTrainer:
+    """Trains one new block of ``block_layout`` on top of a frozen network of ``frozen_layout``.
+
+    Build once per learner (the compiled library is cached on disk by content, so later
+    learners and processes load it in milliseconds); every update then calls :meth:`train`.
+    ``codegen=False`` (or a machine without a C compiler) evaluates the same functions in
+    CasADi's virtual machine, about 2.5x slower.
+    """
+
+    def __init__(
+        self,
+        nominal: CasadiXdot,
+        frozen_layout: KnodeLayout,
+        block_layout: KnodeLayout,
+        substeps: int = 1,
+        *,
+        codegen: bool = True,
+        codegen_flags: Sequence[str] = ("-O2",),
+    ):
+        if (frozen_layout.n_in, frozen_layout.n_out) != (block_layout.n_in, block_layout.n_out):
+            raise ValueError(f"frozen layout {frozen_layout} and block {block_layout} differ")
+        if substeps < 1:
+            raise ValueError(f"substeps must be at least 1, got {substeps}")
+        self.frozen_layout = frozen_layout
+        self.block_layout = block_layout
+        n, m = block_layout.state_dim, block_layout.input_dim
+        th_b = ca.SX.sym("theta_block", block_layout.n_params)
+        th_f = ca.SX.sym("theta_frozen", frozen_layout.n_params)
+        x0, u, dt = ca.SX.sym("x0", n), ca.SX.sym("u", m), ca.SX.sym("dt")
+        x1, w = ca.SX.sym("x1", n), ca.SX.sym("inv_scale", n)
+        d_frozen = residual_casadi_function(frozen_layout)
+        d_block = residual_casadi_function(block_layout)
+        f0 = nominal(ca.SX.sym("xs", n), ca.SX.sym("us", m))
+        if f0.shape != (n, 1):
+            raise ValueError(f"nominal model returns shape {f0.shape}, expected ({n}, 1)")
+
+        def rhs(x):
+            return nominal(x, u) + d_frozen(x, u, th_f) + d_block(x, u, th_b)
+
+        x_pred = kutta38_step(rhs, x0, dt, substeps)
+        e = ca.sumsqr((x_pred - x1) * w)
+        grad = ca.gradient(e, th_b)
+        fns = [
+            ca.Function(
+                "online_block_grad",
+                [th_b, th_f, x0, u, dt, x1, w],
+                [e, grad, x_pred],
+                ["theta_block", "theta_frozen", "x0", "u", "dt", "x1", "inv_scale"],
+                ["sq_err", "grad", "x_pred"],
+            ),
+            ca.Function(
+                "online_block_predict",
+                [th_b, th_f, x0, u, dt],
+                [x_pred],
+                ["theta_block", "theta_frozen", "x0", "u", "dt"],
+                ["x_pred"],
+            ),
+        ]
+        name = f"online_{frozen_layout.hidden}_{block_layout.hidden}_{n}x{m}_rk{substeps}"
+        compiled = compile_functions(name, fns, enabled=codegen, flags=tuple(codegen_flags))
+        self._grad_fn = compiled["online_block_grad"]
+        self._predict_fn = compiled["online_block_predict"]
+        seg = _segments(block_layout)
+        # W1, b1, W2, b2 are one contiguous run of θ (between in_std and out_scale).
+        self._trained = slice(seg["W1"].start, seg["b2"].stop)
+        decay = np.zeros(block_layout.n_params)
+        for k in _DECAYED:
+            decay[seg[k]] = 1.0
+        self._decay = decay[self._trained]
+        self._batch_fns: dict[int, ca.Function] = {}
+        self._train_fns: dict[tuple, ca.Function] = {}
+
+    def _batch_fn(self, batch: int) -> ca.Function:
+        """Σ over ``batch`` transitions of (squared error, gradient): θ's and scales shared."""
+        if batch not in self._batch_fns:
+            self._batch_fns[batch] = self._grad_fn.map(
+                f"online_block_grad_{batch}", "serial", batch, [0, 1, 6], [0, 1]
+            )
+        return self._batch_fns[batch]
+
+    def _train_fn(self, batch: int, epochs: int, adam: AdamSettings) -> ca.Function:
+        """``epochs`` Adam steps unrolled into one function (one call per update, no Python
+        between epochs): (θ0, θ_frozen, X0, U, DT, X1, 1/s, lr/(1−β1^t), sqrt(1−β2^t)) ->
+        (θ, loss of each epoch)."""
+        key = (batch, epochs, adam)
+        if key in self._train_fns:
+            return self._train_fns[key]
+        lay, n = self.block_layout, self.block_layout.state_dim
+        gsum = self._batch_fn(batch)
+        th0 = ca.MX.sym("theta0", lay.n_params)
+        thf = ca.MX.sym("theta_frozen", self.frozen_layout.n_params)
+        x0, x1 = ca.MX.sym("x0", n, batch), ca.MX.sym("x1", n, batch)
+        u, dt = ca.MX.sym("u", lay.input_dim, batch), ca.MX.sym("dt", 1, batch)
+        w = ca.MX.sym("inv_scale", n)
+        step_size, sqrt_bc2 = ca.MX.sym("step_size", epochs), ca.MX.sym("sqrt_bc2", epochs)
+        a, b = self._trained.start, self._trained.stop
+        head, tail = th0[:a], th0[b:]
+        p = th0[a:b]
+        m1 = ca.MX.zeros(b - a)
+        m2 = ca.MX.zeros(b - a)
+        count = n * batch  # the loss is a mean over transitions and states
+        losses = []
+        for t in range(epochs):
+            sq, grad, _ = gsum(ca.vertcat(head, p, tail), thf, x0, u, dt, x1, w)
+            losses.append(sq / count)
+            g = grad[a:b] / count
+            if adam.weight_decay:
+                g = g + adam.weight_decay * self._decay * p
+            # torch.optim.Adam, single-tensor form, operation for operation.
+            m1 = m1 + (g - m1) * (1 - adam.beta1)
+            m2 = m2 * adam.beta2 + (1 - adam.beta2) * g * g
+            p = p - step_size[t] * (m1 / (ca.sqrt(m2) / sqrt_bc2[t] + adam.eps))
+        fn = ca.Function(
+            f"online_train_{batch}_{epochs}",
+            [th0, thf, x0, u, dt, x1, w, step_size, sqrt_bc2],
+            [ca.vertcat(head, p, tail), ca.vertcat(*losses)],
+        )
+        self._train_fns[key] = fn
+        return fn
+
+    def predict(
+        self,
+        theta_block: np.ndarray,
+        theta_frozen: np.ndarray,
+        x0: np.ndarray,
+        u: np.ndarray,
+        dt_s: np.ndarray,
+    ) -> np.ndarray:
+        """One step of ``f + d_frozen + d_block``: x0 (B, n), u (B, m), dt (B,) -> (B, n)."""
+        out = self._predict_fn(theta_block, theta_frozen, x0.T, u.T, np.reshape(dt_s, (1, -1)))
+        return out.full().T
+
+    def loss_and_grad(
+        self,
+        theta_block: np.ndarray,
+        theta_frozen: np.ndarray,
+        x0: np.ndarray,
+        u: np.ndarray,
+        dt_s: np.ndarray,
+        x1: np.ndarray,
+        loss_scale: np.ndarray,
+    ) -> tuple[float, np.ndarray]:
+        """The window's loss and its gradient with respect to the whole block θ."""
+        cols = self._columns(x0, u, dt_s, x1, loss_scale)
+        return self._eval(theta_block, theta_frozen, cols)
+
+    def _columns(self, x0, u, dt_s, x1, loss_scale):
+        b = x0.shape[0]
+        if not (u.shape[0] == b and np.size(dt_s) == b and x1.shape == x0.shape):
+            raise ValueError(
+                f"window arrays disagree: x0 {x0.shape}, u {u.shape}, dt {np.shape(dt_s)}, "
+                f"x1 {x1.shape}"
+            )
+        if b == 0:
+            raise ValueError("empty window: no transitions to train on")
+        return (
+            np.ascontiguousarray(x0.T),
+            np.ascontiguousarray(u.T),
+            np.reshape(np.asarray(dt_s, dtype=float), (1, -1)),
+            np.ascontiguousarray(x1.T),
+            1.0 / np.asarray(loss_scale, dtype=float),
+        )
+
+    def _eval(self, theta_block, theta_frozen, cols) -> tuple[float, np.ndarray]:
+        x0, u, dt, x1, w = cols
+        sq, grad, _ = self._batch_fn(x0.shape[1])(theta_block, theta_frozen, x0, u, dt, x1, w)
+        count = x0.shape[0] * x0.shape[1]  # mean over transitions and states
+        return float(sq) / count, grad.full().ravel() / count
+
+    def train(
+        self,
+        theta_block: np.ndarray,
+        theta_frozen: np.ndarray,
+        x0: np.ndarray,
+        u: np.ndarray,
+        dt_s: np.ndarray,
+        x1: np.ndarray,
+        loss_scale: np.ndarray,
+        *,
+        epochs: int,
+        adam: AdamSettings,
+    ) -> tuple[np.ndarray, list[float]]:
+        """Full-batch Adam on W1, b1, W2, b2 of ``theta_block``; returns (θ, loss per epoch).
+
+        As ``train.fit``: each epoch's loss is taken before that epoch's step, so the first
+        is the loss of the initial block and the last the loss before the final step.
+        """
+        if epochs < 1:
+            raise ValueError(f"epochs must be at least 1, got {epochs}")
+        cols = self._columns(x0, u, dt_s, x1, loss_scale)
+        # Bias corrections in Python floats, as torch computes them.
+        step_size = [adam.lr / (1 - adam.beta1 ** float(t)) for t in range(1, epochs + 1)]
+        sqrt_bc2 = [(1 - adam.beta2 ** float(t)) ** 0.5 for t in range(1, epochs + 1)]
+        fn = self._train_fn(cols[0].shape[1], epochs, adam)
+        theta, losses = fn(theta_block, theta_frozen, *cols, step_size, sqrt_bc2)
+        return theta.full().ravel(), losses.full().ravel().tolist()
