@@ -188,10 +188,10 @@ def _fly(
     from firmware_sim.params import load_vehicle
     from firmware_sim.scenario import load_scenario
     from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import run_flight
+    from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, run_flight
     from groundstation.reference import load_trajectory
 
-    ctrl = build_controller(controller, knode)
+    ctrl = build_controller(controller, knode, mpc_budget_s=LOCKSTEP_BUDGET_S)
     try:
         return run_flight(
             ctrl,

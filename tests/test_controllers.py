@@ -13,7 +13,7 @@ from groundstation.control.controllers import (
     controller_names,
     load_controller_config,
 )
-from groundstation.experiments.closed_loop import run_flight
+from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, run_flight
 from groundstation.experiments.knode_sim import load_sim_knode
 from groundstation.reference import load_trajectory
 
@@ -33,7 +33,7 @@ def knode():
 
 
 def fly(name, knode, scenario, duration_s=6.0, trajectory="circle_3m_1mps"):
-    ctrl = build_controller(name, knode)
+    ctrl = build_controller(name, knode, mpc_budget_s=LOCKSTEP_BUDGET_S)
     try:
         return run_flight(
             ctrl,

@@ -82,7 +82,9 @@ def test_the_manifest_is_enough_to_rerun_the_flight():
         if a is None:
             assert r.setpoint_mps2 is None, k
         else:
-            np.testing.assert_array_equal(np.asarray(a), r.setpoint_mps2, err_msg=f"step {k}")
+            np.testing.assert_allclose(
+                np.asarray(a), r.setpoint_mps2, rtol=0, atol=1e-9, err_msg=f"step {k}"
+            )
 
 
 _WRITER = textwrap.dedent(

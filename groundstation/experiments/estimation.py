@@ -28,7 +28,7 @@ from firmware_sim.params import load_vehicle
 from firmware_sim.rotation import quat_to_rotmat
 from firmware_sim.scenario import load_scenario
 from groundstation.control.controllers import build_controller, load_controller_config, load_nominal
-from groundstation.experiments.closed_loop import FlightResult, run_flight
+from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, FlightResult, run_flight
 from groundstation.models.knode import KnodeModel
 from groundstation.reference import load_trajectory
 
@@ -115,7 +115,7 @@ def run_estimation_study(
         for k, name in enumerate(estimators):
             cfg = load_controller_config(name)
             nominal = load_nominal(cfg.nominal)
-            ctrl = build_controller(cfg, knode)
+            ctrl = build_controller(cfg, knode, mpc_budget_s=LOCKSTEP_BUDGET_S)
             try:
                 r = run_flight(ctrl, vehicle, load_scenario(case.scenario), traj, duration_s)
             finally:
