@@ -6,6 +6,12 @@ to a sender we did not choose (unlike pymavlink's ``udpin``, which adds every se
 client). Frames are parsed one datagram at a time with pymavlink's parser; bad ones are
 counted. NED/FRD ↔ ENU/FLU happens here, at the edge, through :mod:`firmware_sim.frames`.
 
+Signing (optional, ``signing``: a :class:`firmware_sim.signing.Signing`): it is attached to
+the packer and the parser, so everything sent is signed and every frame received must be
+correctly signed, fresh and not replayed; refusals are counted by reason in
+``signing.rejected`` (and in :attr:`MavlinkClient.rejected`), not as ``malformed``. As in the
+emulator, the packets handed to ``on_packet`` (the tlog) have their signatures stripped.
+
 Setpoints: SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, ``type_mask`` 3135
 (acceleration only). Telemetry kept: HEARTBEAT (armed flag, PX4 custom mode), HIGHRES_IMU
 (specific force and rates, FRD → FLU), COMMAND_ACK (by command id).
@@ -23,7 +29,8 @@ from collections.abc import Callable
 import numpy as np
 
 from firmware_sim import frames
-from firmware_sim.vehicle import TYPE_MASK_ACCEL, parse_address
+from firmware_sim.signing import strip_signature
+from firmware_sim.vehicle import TYPE_MASK_ACCEL, parse_address, parse_datagram
 from groundstation.station.core import ImuSample
 
 os.environ["MAVLINK20"] = "1"
@@ -77,8 +84,7 @@ class MavlinkClient:
         self._parser = mavlink.MAVLink(None, 0, 0)
         self._parser.robust_parsing = True
         if signing is not None:
-            signing.setup_outgoing(self._out)
-            signing.setup_incoming(self._parser)
+            signing.attach(self._out, self._parser)  # one shared timestamp state
         self._sock: socket.socket | None = None
         self.counters: Counter = Counter()
         """Rejected input by reason."""
@@ -121,6 +127,15 @@ class MavlinkClient:
         return self._sock.getsockname()
 
     @property
+    def rejected(self) -> dict[str, int]:
+        """Every input dropped so far, by reason: :attr:`counters` plus signing refusals."""
+        out = dict(self.counters)
+        if self.signing is not None:
+            for reason, n in self.signing.rejected.items():
+                out[f"signing_{reason.value}"] = n
+        return out
+
+    @property
     def mode_name(self) -> str:
         """The PX4 mode of the last HEARTBEAT, by name (``main/sub`` numbers if unknown)."""
         main, sub = (self.custom_mode >> 16) & 0xFF, (self.custom_mode >> 24) & 0xFF
@@ -145,7 +160,11 @@ class MavlinkClient:
             return
         self.sent[msg.get_type()] += 1
         if self.on_packet is not None:
-            self.on_packet(buf)
+            self.on_packet(self._loggable(buf))
+
+    def _loggable(self, frame: bytes) -> bytes:
+        """What the tlog gets: with signing on, the frame unsigned (as the emulator logs)."""
+        return strip_signature(frame) if self.signing is not None else bytes(frame)
 
     def send_heartbeat_if_due(self, now_s: float | None = None) -> None:
         now = self.clock() if now_s is None else now_s
@@ -211,19 +230,10 @@ class MavlinkClient:
         if addr != self.vehicle_address:
             self.counters["foreign_source"] += 1
             return
-        p = self._parser
-        try:
-            msgs = p.parse_buffer(data) or []
-        except Exception:
-            msgs = [None]
-        if p.buf_len() > 0:
-            msgs.append(None)  # a truncated frame at the end of the datagram
-        # A datagram holds whole frames: never let leftovers swallow the next datagram.
-        p.buf = bytearray()
-        p.buf_index = 0
-        p.expected_length = mavlink.HEADER_LEN_V1 + 2
-        p.have_prefix_error = False
+        msgs = parse_datagram(self._parser, data)  # the emulator's parser: whole frames only
         for m in msgs:
+            if m is not None and self.signing is not None and self.signing.is_signature_error(m):
+                continue  # counted by reason in self.signing.rejected
             if m is None or m.get_type() == "BAD_DATA":
                 self.counters["malformed"] += 1
             elif m.get_msgId() < 0:
@@ -241,7 +251,7 @@ class MavlinkClient:
             return
         self.received[kind] += 1
         if self.on_packet is not None:
-            self.on_packet(m.get_msgbuf())
+            self.on_packet(self._loggable(m.get_msgbuf()))
         now = self.clock()
         if kind == "HEARTBEAT":
             if m.get_srcComponent() == self.target[1]:

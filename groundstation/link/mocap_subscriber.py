@@ -2,9 +2,11 @@
 
 Each sample on ``mocap/<body>/pose`` is CDR ``geometry_msgs/msg/PoseStamped`` (ENU, xyzw).
 A sample is rejected, counted by reason and dropped when it does not decode (malformed CDR),
-has another ``frame_id``, carries non-finite numbers, a quaternion whose norm is off by more
-than ``quat_norm_tol`` (a unit quaternion is re-normalised), or a stamp not after the last
-accepted one (out of order or repeated). Accepted samples are stamped with their arrival
+has another ``frame_id``, carries non-finite numbers, a position coordinate beyond
+``max_abs_position_m`` (finite but absurd: its finite difference would overflow the velocity
+filter and the L1 predictor), a quaternion whose norm is off by more than ``quat_norm_tol``
+(a unit quaternion is re-normalised), or a stamp not after the last accepted one (out of
+order or repeated). Accepted samples are stamped with their arrival
 time on the subscriber's clock (``time.monotonic`` unless given) inside the Zenoh callback,
 which is where the mocap → setpoint latency starts.
 """
@@ -23,7 +25,10 @@ import numpy as np
 from firmware_sim.mocap import decode_pose_stamped, mocap_key, zenoh_loopback_config
 from groundstation.station.core import PoseSample
 
-__all__ = ["MocapSubscriber", "ReceivedPose", "validate_pose"]
+__all__ = ["MAX_ABS_POSITION_M", "MocapSubscriber", "ReceivedPose", "validate_pose"]
+
+MAX_ABS_POSITION_M = 1000.0
+"""Largest plausible |coordinate| of a pose, m: a mocap volume is tens of metres across."""
 
 
 @dataclass(frozen=True)
@@ -34,7 +39,11 @@ class ReceivedPose:
 
 
 def validate_pose(
-    payload: bytes, frame_id: str, last_stamp_s: float | None, quat_norm_tol: float = 1e-3
+    payload: bytes,
+    frame_id: str,
+    last_stamp_s: float | None,
+    quat_norm_tol: float = 1e-3,
+    max_abs_position_m: float = MAX_ABS_POSITION_M,
 ) -> PoseSample | str:
     """The pose in ``payload``, or the reason it is rejected."""
     try:
@@ -45,7 +54,9 @@ def validate_pose(
         return "wrong_frame"
     if not (math.isfinite(stamp) and np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         return "non_finite"
-    norm = float(np.linalg.norm(q))
+    if np.max(np.abs(p)) > max_abs_position_m:
+        return "out_of_range"
+    norm = math.hypot(*q)  # no overflow warning for a huge (finite) quaternion
     if abs(norm - 1.0) > quat_norm_tol:
         return "non_unit_quaternion"
     if last_stamp_s is not None and stamp <= last_stamp_s:

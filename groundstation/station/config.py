@@ -76,7 +76,9 @@ class StationConfig:
     system_id: Annotated[int, Field(ge=1, le=255)] = 255
     component_id: Annotated[int, Field(ge=0, le=255)] = 190
     signing_key_file: str = ""
-    """MAVLink 2 signing key file ("" = unsigned)."""
+    """MAVLink 2 signing key file ("" = unsigned): the same file as the emulator's
+    ``[link] signing_key_file`` (64 hex characters or a passphrase, see
+    :func:`firmware_sim.signing.load_key`; make one with ``firmware-sim keygen FILE``)."""
 
     def model_path(self) -> Path:
         return Path(self.knode_model) if self.knode_model else DEFAULT_GS_MODEL

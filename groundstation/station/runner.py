@@ -19,6 +19,10 @@ setpoints to the disarmed vehicle advance time until a pose is seen), then arm, 
 first setpoint and switch to OFFBOARD (MAVSDK's order). End (mission done, a land action,
 or ``stop`` set, e.g. by Ctrl-C): command NAV_LAND and wait until the vehicle disarms on
 touchdown (lockstep: keep the clock moving with setpoints, which LAND ignores).
+
+Signing: with ``StationConfig.signing_key_file`` set (or a ``signing`` passed in), the link
+signs everything it sends and accepts only correctly signed, fresh frames
+(:mod:`firmware_sim.signing`); the tlog (``on_packet``) gets the frames unsigned.
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ class StepTiming:
 
 @dataclass
 class WireFlight:
+    steps: int = 0
+    """Station steps run (also with ``keep_records=False``, when the lists stay empty)."""
     records: list[StepRecord] = field(default_factory=list)
     inputs: list[StationInputs] = field(default_factory=list)
     timing: list[StepTiming] = field(default_factory=list)
@@ -90,20 +96,39 @@ def fly_over_wire(
     land_timeout_s: float = 20.0,
     max_duration_s: float | None = None,
     signing=None,
+    keep_records: bool = True,
 ) -> WireFlight:
-    """Fly ``station``'s mission against a running emulator (module docstring)."""
+    """Fly ``station``'s mission against a running emulator (module docstring).
+
+    ``signing``: a :class:`firmware_sim.signing.Signing` to use; None builds one from
+    ``station.config.signing_key_file`` ("" = unsigned). ``keep_records=False``: the
+    records, inputs and timings go only to ``on_step``, so a long flight's memory stays
+    flat (a step's record, inputs and timing take about 5 KiB, the MPC plan included:
+    an hour at 100 Hz would keep ~2 GB).
+    """
     cfg = station.config
     T = cfg.period_s
     stop = stop or threading.Event()
     flight = WireFlight()
+    if signing is None and cfg.signing_key_file:
+        from firmware_sim.signing import Signing, load_key
+
+        signing = Signing(load_key(cfg.signing_key_file))  # SigningError names the file
     mocap = MocapSubscriber(cfg.zenoh, cfg.mocap_body)
     link = MavlinkClient(
         cfg.mavlink, cfg.system_id, cfg.component_id, on_packet=on_packet, signing=signing
     )
     with mocap.open(), link.open():
         if not link.wait(lambda: link.heartbeat_arrival_s is not None, connect_timeout_s):
+            hint = ""
+            if signing is not None:
+                refused = {r.value: n for r, n in signing.rejected.items()}
+                hint = (
+                    f" (signing is on, frames refused: {refused or 'none'}; a vehicle with "
+                    "another key, or without signing, ignores us: check both key files)"
+                )
             raise LinkError(
-                f"no HEARTBEAT from the vehicle at {cfg.mavlink} in {connect_timeout_s} s"
+                f"no HEARTBEAT from the vehicle at {cfg.mavlink} in {connect_timeout_s} s{hint}"
             )
         got = _first_pose(mocap, link, lockstep, connect_timeout_s)
         if got is None:
@@ -116,6 +141,7 @@ def fly_over_wire(
         t_sim = t_base
         k = 0
         engaged = False
+        prev_phase = None
         while True:
             if lockstep:
                 if k > 0:
@@ -153,11 +179,12 @@ def fly_over_wire(
             w0 = time.perf_counter()
             rec = station.step(inp)
             step_wall = time.perf_counter() - w0
-            if flight.records and rec.phase != flight.records[-1].phase:
+            if prev_phase is not None and rec.phase != prev_phase:
                 log.warning(
                     "t=%.2f s: %s -> %s (mocap age %.0f ms)",
-                    t_now, flight.records[-1].phase, rec.phase, 1e3 * rec.mocap_age_s,
+                    t_now, prev_phase, rec.phase, 1e3 * rec.mocap_age_s,
                 )  # fmt: skip
+            prev_phase = rec.phase
             if rec.setpoint_mps2 is not None:
                 if not engaged:
                     link.arm()
@@ -174,13 +201,15 @@ def fly_over_wire(
                 link.armed,
                 link.mode_name,
                 link.received["HEARTBEAT"],
-                sum(link.counters.values()),
+                sum(link.rejected.values()),
             )
             if new and latency > T:
                 flight.deadline_misses += 1
-            flight.inputs.append(inp)
-            flight.records.append(rec)
-            flight.timing.append(timing)
+            flight.steps += 1
+            if keep_records:
+                flight.inputs.append(inp)
+                flight.records.append(rec)
+                flight.timing.append(timing)
             if on_step is not None:
                 on_step(inp, rec, timing)
             k += 1
@@ -189,7 +218,7 @@ def fly_over_wire(
                 break
         link.land()
         flight.landed = _wait_landed(link, lockstep, land_timeout_s, T)
-        flight.link_counters = dict(link.counters)
+        flight.link_counters = link.rejected
         flight.mocap_rejected = dict(mocap.rejected)
     return flight
 

@@ -1,0 +1,320 @@
+"""Soak: a long realtime flight with mocap dropouts, the station logging as always.
+
+    python -m bench.soak [--duration 600] [--controller NAME] [--dropout 0.01]
+                         [--json FILE] [--keep-log DIR]
+
+The emulator (``firmware-sim``) runs as a child process in realtime with
+``[mocap] dropout_probability`` (1 % by default; the emulator has a constant mocap latency
+and no jitter model, so the only jitter is the shared machine's own); the station flies
+``duration`` seconds of the paper's 1 m circle at 0.4 m/s with ``fly_over_wire`` and
+records the run with the logbook (``open_station_log`` + ``StationRecorder``), keeping no
+records in memory itself (``keep_records=False``).
+
+A hold that the watchdog starts on a scheduling gap (no fault: two dropouts in a row plus a
+late wake-up exceed its 30 ms) is resumed by the bench's operator once mocap is fresh, as
+an operator would; holds and resumes are counted. Reported (JSON, default
+``bench/results/soak_<date>.json``):
+
+* loop latency (pose arrival → setpoint sent) median, p99, max, and deadline misses
+  (latency above one control period); MPC overruns (solve above ``budget_s``) and fallbacks;
+* resident memory (VmRSS) of the station and of the emulator at start, every minute, end,
+  and the station's growth rate after the first minute;
+* log completeness: steps flown against steps and inputs in the MCAP read back with
+  ``open_run`` (and its problems), poses logged, tlog packets handed over against read back;
+* mocap: samples lost on the way (the watchdog's sequence gaps), rejects, holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import time
+from array import array
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident set size of a process from ``/proc/<pid>/status``, MiB (nan if gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+class Operator:
+    """``command_source`` + ``on_step``: resumes a hold once mocap is fresh again; counts."""
+
+    def __init__(self, stale_after_s: float) -> None:
+        self.stale_after_s = stale_after_s
+        self.last = None
+        self.holds = 0
+        self.resumes = 0
+        self.phases: dict[str, int] = {}
+        self.outages: list[dict] = []
+        """Stale-mocap episodes: start (station clock), largest mocap age, and the largest
+        interval between two station steps in it (large: the station itself was starved;
+        small: the station ran and no pose came, so the emulator or the link stalled)."""
+        self._outage: dict | None = None
+
+    def on_step(self, rec) -> None:
+        last = self.last
+        if last is not None and rec.phase != last.phase:
+            self.phases[rec.phase] = self.phases.get(rec.phase, 0) + 1
+            if rec.phase == "hold":
+                self.holds += 1
+        if rec.mocap_age_s > self.stale_after_s:
+            gap_ms = 0.0 if last is None else 1e3 * (rec.t_s - last.t_s)
+            if self._outage is None:
+                self._outage = {"t_s": round(rec.t_s, 3), "max_age_ms": 0.0, "max_step_gap_ms": 0.0}
+            o = self._outage
+            o["max_age_ms"] = round(max(o["max_age_ms"], 1e3 * rec.mocap_age_s), 1)
+            o["max_step_gap_ms"] = round(max(o["max_step_gap_ms"], gap_ms), 1)
+        elif self._outage is not None:
+            self.outages.append(self._outage)
+            self._outage = None
+        self.last = rec
+
+    def finish(self) -> list[dict]:
+        if self._outage is not None:
+            self.outages.append(self._outage)
+            self._outage = None
+        return self.outages
+
+    def __call__(self) -> str | None:
+        r = self.last
+        if r is not None and r.phase == "hold" and r.mocap_age_s <= self.stale_after_s:
+            self.resumes += 1
+            return "resume"
+        return None
+
+
+def run(
+    duration_s: float = 600.0,
+    *,
+    controller: str | None = None,
+    dropout_probability: float = 0.01,
+    json_path: str | Path | None = None,
+    keep_log: str | Path | None = None,
+) -> dict:
+    from groundstation.logbook.run import open_run
+    from groundstation.station.app import (
+        free_port,
+        start_emulator,
+        station_config_for,
+        stop_process,
+        wait_for_port_owner,
+    )
+    from groundstation.station.config import load_station_config
+    from groundstation.station.core import build_station_core
+    from groundstation.station.recording import (
+        INPUTS_TOPIC,
+        STEP_TOPIC,
+        StationRecorder,
+        open_station_log,
+    )
+    from groundstation.station.runner import fly_over_wire
+
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    cfg = station_config_for(
+        load_station_config(),
+        controller=controller,
+        trajectory="circle_1m_0p4mps",
+        duration_s=duration_s,
+        zenoh_port=zport,
+        mavlink_port=mport,
+    )
+    tmp = Path(tempfile.mkdtemp(prefix="soak_"))
+    emu_cfg = tmp / "emulator.toml"
+    emu_cfg.write_text(f"[mocap]\ndropout_probability = {dropout_probability!r}\n")
+    proc = start_emulator(mport, zport, config=str(emu_cfg), log_path=tmp / "emulator.log")
+    memory: list[dict] = []
+    latencies = array("d")
+    packets = 0
+    poses_used = 0
+    load_start = os.getloadavg()
+    station = runlog = None
+    op = Operator(cfg.watchdog.stale_after_s)
+    t0 = time.monotonic()
+    next_sample_s = t0
+
+    def sample(label: str) -> None:
+        memory.append(
+            {
+                "t_s": round(time.monotonic() - t0, 1),
+                "label": label,
+                "station_rss_mb": round(rss_mb(), 1),
+                "emulator_rss_mb": round(rss_mb(proc.pid), 1),
+            }
+        )
+
+    def on_step(inp, rec, timing) -> None:
+        nonlocal poses_used, next_sample_s
+        recorder.on_step(inp, rec, timing)
+        op.on_step(rec)
+        if inp.pose is not None:
+            poses_used += 1
+        if timing.latency_s == timing.latency_s:  # not nan: a pose came this step
+            latencies.append(timing.latency_s)
+        if time.monotonic() >= next_sample_s:
+            sample("start" if not memory else f"minute {len(memory)}")
+            next_sample_s += 60.0
+
+    def on_packet(buf: bytes) -> None:
+        nonlocal packets
+        packets += 1
+        recorder.on_packet(buf)
+
+    try:
+        wait_for_port_owner(proc)
+        station = build_station_core(cfg, online_synchronous=False)
+        runlog = open_station_log(
+            cfg, root=tmp / "logs", lockstep=False, online_synchronous=False,
+            extra={"bench": "soak", "dropout_probability": dropout_probability},
+        )  # fmt: skip
+        recorder = StationRecorder(runlog, cfg.mocap_body)
+        t0 = next_sample_s = time.monotonic()
+        try:
+            flight = fly_over_wire(
+                station,
+                lockstep=False,
+                on_step=on_step,
+                on_packet=on_packet,
+                command_source=op,
+                keep_records=False,
+            )
+        finally:
+            sample("end")
+            runlog.close()
+        wall_s = time.monotonic() - t0
+    finally:
+        stop_process(proc)
+        if station is not None:
+            station.controller.close()
+    diag = station.controller.mpc.diagnostics
+    last = op.last
+
+    t_read = time.monotonic()
+    run_back = open_run(runlog.dir)
+    steps_logged = len(run_back[STEP_TOPIC])
+    inputs_logged = len(run_back[INPUTS_TOPIC])
+    poses_logged = len(run_back[f"/mocap/{cfg.mocap_body}/pose"])
+    tlog_back = len(run_back.tlog())
+    problems = list(run_back.problems)
+    read_s = time.monotonic() - t_read
+    del run_back
+
+    lat_ms = np.frombuffer(latencies, dtype=float) * 1e3
+    minutes = [m for m in memory if m["label"].startswith("minute")]
+    growth = float("nan")
+    if len(minutes) >= 2:  # after the first minute (imports, caches, first allocations)
+        t = np.array([m["t_s"] for m in minutes]) / 60.0
+        growth = float(np.polyfit(t, [m["station_rss_mb"] for m in minutes], 1)[0])
+    result = {
+        "date": dt.date.today().isoformat(),
+        "command": f"python -m bench.soak --duration {duration_s:g} --dropout "
+        f"{dropout_probability:g}" + (f" --controller {controller}" if controller else ""),
+        "controller": cfg.controller,
+        "trajectory_duration_s": duration_s,
+        "wall_s": round(wall_s, 1),
+        "mocap_dropout_probability": dropout_probability,
+        "mocap_jitter": "none modelled (constant latency only); the machine's own scheduling",
+        "load_average_start": [round(x, 2) for x in load_start],
+        "load_average_end": [round(x, 2) for x in os.getloadavg()],
+        "final_phase": None if last is None else last.phase,
+        "landed": flight.landed,
+        "steps": flight.steps,
+        "latency_median_ms": float(np.median(lat_ms)),
+        "latency_p99_ms": float(np.percentile(lat_ms, 99)),
+        "latency_max_ms": float(np.max(lat_ms)),
+        "deadline_misses": flight.deadline_misses,
+        "deadline_miss_fraction": flight.deadline_misses / max(len(lat_ms), 1),
+        "mpc_budget_ms": 1e3 * station.controller.mpc.config.budget_s,
+        "mpc_overruns": diag.n_overruns,
+        "mpc_failures": diag.n_failures,
+        "fallback_shifted": diag.n_fallback_shifted,
+        "fallback_hover": diag.n_fallback_hover,
+        "mocap_sequence_gaps": None if last is None else last.mocap_gaps,
+        "mocap_rejected": flight.mocap_rejected,
+        "link_rejected": flight.link_counters,
+        "stale_episodes": len(op.finish()),
+        "longest_stale_episodes": sorted(op.outages, key=lambda o: -o["max_age_ms"])[:10],
+        "holds": op.holds,
+        "operator_resumes": op.resumes,
+        "phase_entries": op.phases,
+        "memory": memory,
+        "station_rss_growth_mb_per_min": growth,
+        "log": {
+            "steps_flown": flight.steps,
+            "steps_logged": steps_logged,
+            "inputs_logged": inputs_logged,
+            "poses_used": poses_used,
+            "poses_logged": poses_logged,
+            "tlog_packets_handed": packets,
+            "tlog_packets_read_back": tlog_back,
+            "problems": problems,
+            "complete": steps_logged == inputs_logged == flight.steps
+            and poses_logged == poses_used
+            and tlog_back == packets
+            and not problems,
+            "read_back_s": round(read_s, 1),
+            "bytes": sum(p.stat().st_size for p in runlog.dir.rglob("*") if p.is_file()),
+        },
+    }
+    if keep_log:
+        shutil.copytree(tmp, Path(keep_log) / tmp.name)
+    shutil.rmtree(tmp, ignore_errors=True)
+    out = Path(json_path) if json_path else RESULTS / f"soak_{result['date']}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    result["json"] = str(out)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=600.0, help="trajectory length, s")
+    p.add_argument("--controller", help="station controller (default: the station config's)")
+    p.add_argument("--dropout", type=float, default=0.01, help="mocap dropout probability")
+    p.add_argument("--json", help="results file (default bench/results/soak_<date>.json)")
+    p.add_argument("--keep-log", help="copy the run directory and emulator log here")
+    args = p.parse_args(argv)
+    r = run(
+        args.duration,
+        controller=args.controller,
+        dropout_probability=args.dropout,
+        json_path=args.json,
+        keep_log=args.keep_log,
+    )
+    mem = r["memory"]
+    print(
+        f"{r['steps']} steps in {r['wall_s']} s ({r['controller']}), final phase "
+        f"{r['final_phase']}, landed {r['landed']}\n"
+        f"latency median {r['latency_median_ms']:.2f} ms, p99 {r['latency_p99_ms']:.2f} ms, "
+        f"max {r['latency_max_ms']:.1f} ms; deadline misses {r['deadline_misses']} "
+        f"({100 * r['deadline_miss_fraction']:.3f} %); MPC overruns {r['mpc_overruns']}\n"
+        f"station RSS {mem[0]['station_rss_mb']} -> {mem[-1]['station_rss_mb']} MiB "
+        f"(growth after minute 1: {r['station_rss_growth_mb_per_min']:.2f} MiB/min); "
+        f"emulator {mem[0]['emulator_rss_mb']} -> {mem[-1]['emulator_rss_mb']} MiB\n"
+        f"log complete: {r['log']['complete']} ({r['log']['steps_logged']}/"
+        f"{r['log']['steps_flown']} steps, {r['log']['tlog_packets_read_back']}/"
+        f"{r['log']['tlog_packets_handed']} tlog packets); holds {r['holds']}, "
+        f"mocap gaps {r['mocap_sequence_gaps']}\n-> {r['json']}"
+    )
+    return 0 if r["log"]["complete"] and r["final_phase"] == "done" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
