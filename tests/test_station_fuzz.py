@@ -477,3 +477,17 @@ def test_the_position_bound_is_what_keeps_an_absurd_pose_from_the_core():
         core.step(StationInputs(0.01 * k, PoseSample(0.01 * k, np.array([0.0, 0.0, 1.0]), q)))
     with pytest.raises(L1InputError, match="non-finite"), np.errstate(over="ignore"):
         core.step(StationInputs(0.05, PoseSample(0.05, np.array(huge), q)))
+
+
+def test_a_forged_far_future_pose_does_not_lock_out_the_real_stream():
+    sub = MocapSubscriber("tcp/127.0.0.1:1")
+    good = [1, 0, 0, 0]
+    assert sub.handle_payload(_payload(1.00, [0, 0, 1.0], good), 0.0)
+    assert not sub.handle_payload(_payload(1e6, [5, 5, 5.0], good), 0.0)  # the forgery
+    for k in range(1, 20):  # the real stream goes on
+        assert sub.handle_payload(_payload(1.00 + 0.01 * k, [0, 0, 1.0], good), 0.0)
+    assert sub.rejected == {"stamp_jump": 1}
+    # A restarted mocap clock (a consistent new timeline) is taken after 10 agreeing poses.
+    taken = [sub.handle_payload(_payload(50.0 + 0.01 * k, [0, 0, 1.0], good), 0.0)
+             for k in range(12)]  # fmt: skip
+    assert taken == [False] * 9 + [True] * 3

@@ -69,7 +69,13 @@ def test_realtime_smoke_flight(ports, tmp_path):
     try:
         cfg = _station("l1_mpc", 1.5, zport, mport, takeoff_s=1.5, settle_s=0.5)
         station = build_station_core(cfg)
-        flight = fly_over_wire(station, lockstep=False)
+
+        def operator() -> str | None:
+            # On a loaded 2-core machine a pose can arrive > 30 ms late: the station then
+            # holds, as it must, and waits for an operator. This smoke test is that operator.
+            return "resume" if station.phase == "hold" else None
+
+        flight = fly_over_wire(station, lockstep=False, command_source=operator)
     finally:
         code = stop_process(proc)
     assert code == 0

@@ -6,7 +6,11 @@ has another ``frame_id``, carries non-finite numbers, a position coordinate beyo
 ``max_abs_position_m`` (finite but absurd: its finite difference would overflow the velocity
 filter and the L1 predictor), a quaternion whose norm is off by more than ``quat_norm_tol``
 (a unit quaternion is re-normalised), or a stamp not after the last accepted one (out of
-order or repeated). Accepted samples are stamped with their arrival
+order or repeated). A stamp more than ``max_stamp_jump_s`` ahead of the last accepted one
+is a ``stamp_jump``: a single forged far-future pose must not make every real pose after it
+"out of order"; a new timeline is taken only after ``rebase_after`` consecutive jumped poses
+that agree with each other (a restarted mocap system). Accepted samples are stamped with
+their arrival
 time on the subscriber's clock (``time.monotonic`` unless given) inside the Zenoh callback,
 which is where the mocap → setpoint latency starts.
 """
@@ -79,6 +83,11 @@ class MocapSubscriber:
         self.frame_id = frame_id
         self.clock = clock
         self.rejected: Counter = Counter()
+        self.max_stamp_jump_s = 1.0
+        """A stamp further ahead of the last accepted one than this is held back, s."""
+        self.rebase_after = 10
+        """Consecutive agreeing jumped poses that make a new timeline."""
+        self._jump_run: list[float] = []
         self.accepted = 0
         self._cond = threading.Condition()
         self._latest: ReceivedPose | None = None
@@ -122,11 +131,30 @@ class MocapSubscriber:
             if isinstance(result, str):
                 self.rejected[result] += 1
                 return False
+            if self._is_jump(result.stamp_s):
+                self.rejected["stamp_jump"] += 1
+                return False
             self._last_stamp = result.stamp_s
             self._latest = ReceivedPose(result, arrival_s)
             self.accepted += 1
             self._cond.notify_all()
             return True
+
+    def _is_jump(self, stamp_s: float) -> bool:
+        """True (and the pose is held back) for a stamp far ahead of the last accepted one,
+        until ``rebase_after`` consecutive such poses agree (module docstring)."""
+        last = self._last_stamp
+        if last is None or stamp_s - last <= self.max_stamp_jump_s:
+            self._jump_run = []
+            return False
+        run = self._jump_run
+        if run and not (run[-1] < stamp_s <= run[-1] + self.max_stamp_jump_s):
+            run.clear()  # not one timeline: start counting again
+        run.append(stamp_s)
+        if len(run) >= self.rebase_after:
+            run.clear()
+            return False  # a consistent new timeline: take it
+        return True
 
     def latest(self) -> ReceivedPose | None:
         with self._cond:
