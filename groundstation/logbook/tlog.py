@@ -5,9 +5,11 @@ Format (QGroundControl, MAVProxy, pymavlink's ``mavlogfile``): a sequence of rec
 MAVLink 1 or 2 packet, signature included if the packet is signed. ``mavlogdump.py``,
 ``mavutil.mavlink_connection("x.tlog")``, MAVExplorer and QGroundControl open it.
 
-Signing keys never reach the file: a MAVLink 2 signature is a 48-bit hash that does not reveal
-the key, so signed packets are logged as they are, but ``SETUP_SIGNING`` (the one message that
-carries the secret key) is refused and counted.
+Signing keys never reach the file: ``SETUP_SIGNING`` (the one message that carries the secret
+key) is refused and counted. The writer would keep a signed packet's signature (a 48-bit
+hash that does not reveal the key), but both ends of this project's link strip signatures
+before logging (``firmware_sim.signing.strip_signature``), so that a log cannot be used to
+guess a passphrase offline.
 
 Crash safety: :class:`TlogWriter` hands its buffer to the OS (``flush``) on the first write
 at least ``flush_interval_s`` after the previous flush, on :meth:`TlogWriter.flush` and on
