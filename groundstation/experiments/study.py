@@ -9,11 +9,9 @@ local process pool (default) or Ray (``pip install '.[cluster]'``); both run the
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import os
-import subprocess
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,7 +21,9 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import CONFIG_DIR, STRICT, ConfigError, find_config, load_toml
+from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
+from groundstation.experiments import results
+from groundstation.experiments.results import git_commit
 
 __all__ = [
     "CSV_COLUMNS",
@@ -186,21 +186,6 @@ def flight_specs(cfg: SimStudyConfig, *, quick: bool, knode_path: str) -> list[F
     return specs
 
 
-def git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short=12", "HEAD"],
-            cwd=CONFIG_DIR.parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=False,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 _KNODE_CACHE: dict[str, object] = {}
 
 
@@ -271,15 +256,7 @@ def run_flight_spec(spec: FlightSpec, key: str, commit: str) -> dict:
 
 def read_rows(csv_path: Path) -> list[dict]:
     """Rows of a (possibly interrupted) flights.csv; a torn last line is ignored."""
-    if not csv_path.exists():
-        return []
-    rows = []
-    with csv_path.open(newline="") as fh:
-        for row in csv.DictReader(fh):
-            if None in row or any(row.get(c) in (None, "") for c in CSV_COLUMNS):
-                continue  # a line cut by an interrupted write
-            rows.append(row)
-    return rows
+    return results.read_rows(csv_path, CSV_COLUMNS)
 
 
 def _local_executor(specs, keys, commit, jobs) -> Iterator[dict]:
@@ -345,14 +322,15 @@ def run_sim_study(
         jobs = jobs or os.cpu_count() or 1
         todo_specs, todo_keys = [s for s, _ in todo], [k for _, k in todo]
         if executor == "local":
-            results: Iterable[dict] = _local_executor(todo_specs, todo_keys, commit, jobs)
+            flights: Iterable[dict] = _local_executor(todo_specs, todo_keys, commit, jobs)
         elif executor == "ray":
-            results = _ray_executor(todo_specs, todo_keys, commit, address)
+            flights = _ray_executor(todo_specs, todo_keys, commit, address)
         else:
             raise ConfigError(f"unknown executor '{executor}' (expected 'local' or 'ray')")
-        _append_rows(
-            csv_path, results, total=len(todo), skipped=len(specs) - len(todo), progress=progress
-        )
+        results.append_rows(
+            csv_path, flights, CSV_COLUMNS, total=len(todo), skipped=len(specs) - len(todo),
+            progress=progress,
+        )  # fmt: skip
 
     wanted = set(keys)
     rows = [r for r in read_rows(csv_path) if r["key"] in wanted]
@@ -362,35 +340,6 @@ def run_sim_study(
 
     plot_fig3(rows, out)
     return summary
-
-
-def _append_rows(
-    csv_path: Path, results: Iterable[dict], *, total: int, skipped: int, progress: bool
-) -> None:
-    from tqdm import tqdm
-
-    if csv_path.exists():
-        # An interrupted run may have left half a line: cut it off before appending.
-        data = csv_path.read_bytes()
-        if data and not data.endswith(b"\n"):
-            csv_path.write_bytes(data[: data.rfind(b"\n") + 1])
-    new_file = not csv_path.exists() or csv_path.stat().st_size == 0
-    with csv_path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
-        if new_file:
-            writer.writeheader()
-        bar = tqdm(
-            total=total,
-            desc=f"flights ({skipped} already done)",
-            disable=not progress,
-            unit="flight",
-        )
-        for row in results:
-            writer.writerow(row)
-            fh.flush()
-            os.fsync(fh.fileno())
-            bar.update(1)
-        bar.close()
 
 
 def _mean(values: list[float]) -> float:
