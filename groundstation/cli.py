@@ -163,6 +163,10 @@ def _station_io_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--headless", action="store_true", help="no dashboard")
     p.add_argument("--host", default="127.0.0.1", help="dashboard address (loopback default)")
     p.add_argument("--port", type=int, default=8080, help="dashboard port")
+    p.add_argument(
+        "--strict-hold", action="store_true",
+        help="after a mocap blip, wait for an explicit resume (default: resume blips < 0.25 s)",
+    )  # fmt: skip
 
 
 def _station(name: str):

@@ -228,3 +228,33 @@ def test_a_hold_nobody_resumes_ends_in_a_landing():
             break
     assert rec.phase == "land"
     assert t == pytest.approx(0.2 + 1.0, abs=0.011)
+
+
+def test_the_demo_operator_resumes_blips_but_not_outages_or_operator_holds():
+    from groundstation.station.commands import BlipResumer
+
+    core = build_station_core(_short_config("l1_mpc", duration_s=10.0))
+    op = BlipResumer(core, max_blip_s=0.25)
+    q = np.array([1.0, 0, 0, 0])
+    t = [0.0]
+
+    def step(pose=True, command=None):
+        cmd = command or op()
+        t[0] += 0.01
+        pose_ = PoseSample(t[0], np.zeros(3), q) if pose else None
+        return core.step(StationInputs(t[0], pose_, command=cmd))
+
+    for _ in range(30):
+        step()
+    for _ in range(5):  # a 50 ms blip: hold, then resumed once mocap is back
+        step(pose=False)
+    assert core.phase == "hold"
+    phases = [step().phase for _ in range(3)]
+    assert phases[-1] == "track" and op.resumed == 1
+    for _ in range(40):  # a 400 ms outage: still holding after it, waiting for a person
+        step(pose=False)
+    assert [step().phase for _ in range(5)] == ["hold"] * 5
+    step(command="resume")
+    assert core.phase == "track"
+    step(command="hold")  # the operator's own hold is never resumed by it
+    assert [step().phase for _ in range(5)] == ["hold"] * 5 and op.resumed == 1
