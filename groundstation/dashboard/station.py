@@ -156,10 +156,11 @@ class StationDashboard:
                 return "switch controller: only at hover; press 'stop trajectory' first"
             import dataclasses
 
-            from groundstation.station.core import build_station_core
+            from groundstation.station.core import build_station_controller
 
-            cfg = self.station.config
-            new = build_station_core(dataclasses.replace(cfg, controller=arg)).controller
+            cfg = dataclasses.replace(self.station.config, controller=arg)
+            # A live flight: the online learner (if any) trains in its thread.
+            new = build_station_controller(cfg, online_synchronous=False)
             with self._lock:
                 self._pending_controller = new
             return f"switch controller: {arg} takes over at the next step"

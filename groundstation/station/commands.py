@@ -278,22 +278,17 @@ def _track_start(extra: dict) -> float:
 def cmd_replay(args) -> int:
     from groundstation.station.replay import ReplayError, replay_run
 
-    dash = None
-    on_step = None
-    if args.dashboard:
-        from groundstation.dashboard.station import replay_dashboard
-
-        on_step = None
-        dash = replay_dashboard
     try:
-        result = replay_run(args.log, check=args.check, on_step=on_step)
+        result = replay_run(args.log, check=args.check)
     except ReplayError as exc:
         print(f"groundstation replay: {exc}", file=sys.stderr)
         return 2
     for p in result.problems:
         print(f"warning: {p}", file=sys.stderr)
-    if dash is not None:
-        dash(args.log, result, host=args.host, port=args.port)
+    if args.dashboard:
+        from groundstation.dashboard.station import replay_dashboard
+
+        replay_dashboard(args.log, result, host=args.host, port=args.port)
     if args.check:
         if result.divergences:
             print(

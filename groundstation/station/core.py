@@ -43,6 +43,7 @@ __all__ = [
     "StationCore",
     "StationInputs",
     "StepRecord",
+    "build_station_controller",
     "build_station_core",
 ]
 
@@ -245,6 +246,40 @@ class StationCore:
         return self.phase in ("land", "done")
 
 
+def build_station_controller(
+    config: StationConfig,
+    *,
+    online_synchronous: bool = True,
+    mpc_clock=None,
+    deadline: bool = True,
+) -> AccelController:
+    """The controller ``config`` names, built from the station's parts (see
+    :func:`build_station_core` for the options)."""
+    from groundstation.control.accel_mpc import load_accel_mpc_config
+    from groundstation.control.controllers import load_controller_config
+    from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S
+    from groundstation.models.knode import load_model
+    from groundstation.station.controllers import build_accel_controller
+
+    mpc_config = load_accel_mpc_config(config.mpc)
+    mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
+    if not deadline:
+        mpc_config = dataclasses.replace(mpc_config, budget_s=LOCKSTEP_BUDGET_S)
+    needs_model = load_controller_config(config.controller).model != "nominal"
+    knode = load_model(config.model_path()) if needs_model else None
+    return build_accel_controller(
+        config.controller,
+        mpc_config,
+        config.l1,
+        knode,
+        config.online,
+        config.period_s,
+        seed=config.seed,
+        online_synchronous=online_synchronous,
+        clock=mpc_clock,
+    )
+
+
 def build_station_core(
     config: StationConfig,
     *,
@@ -263,29 +298,10 @@ def build_station_core(
     machine's load, not of the flight, and would make runs irreproducible. Solve times are
     still measured.
     """
-    from groundstation.control.accel_mpc import load_accel_mpc_config
-    from groundstation.models.knode import load_model
     from groundstation.reference import load_trajectory, load_trajectory_config
-    from groundstation.station.controllers import build_accel_controller
 
-    mpc_config = load_accel_mpc_config(config.mpc)
-    mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
-    if not deadline:
-        mpc_config = dataclasses.replace(mpc_config, budget_s=3600.0)
-    from groundstation.control.controllers import load_controller_config
-
-    needs_model = load_controller_config(config.controller).model != "nominal"
-    knode = load_model(config.model_path()) if needs_model else None
-    controller = build_accel_controller(
-        config.controller,
-        mpc_config,
-        config.l1,
-        knode,
-        config.online,
-        config.period_s,
-        seed=config.seed,
-        online_synchronous=online_synchronous,
-        clock=mpc_clock,
+    controller = build_station_controller(
+        config, online_synchronous=online_synchronous, mpc_clock=mpc_clock, deadline=deadline
     )
     m = config.mission
     traj_cfg = load_trajectory_config(m.trajectory)

@@ -24,27 +24,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_sim.rotation import quat_to_rotmat
 from firmware_sim.state import GRAVITY_MPS2
 
 __all__ = ["VelocityEstimator", "world_acceleration"]
-
-
-def _rotation(q_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = q_wxyz
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def world_acceleration(
     specific_force_body_mps2: np.ndarray, q_wxyz: np.ndarray, gravity_mps2: float = GRAVITY_MPS2
 ) -> np.ndarray:
     """Kinematic world acceleration (ENU) from an accelerometer's specific force (body FLU)."""
-    a = _rotation(np.asarray(q_wxyz, dtype=float)) @ np.asarray(specific_force_body_mps2, float)
+    a = quat_to_rotmat(q_wxyz) @ np.asarray(specific_force_body_mps2, float)
     a[2] -= gravity_mps2
     return a
 
