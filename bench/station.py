@@ -7,12 +7,19 @@ mocap → setpoint latency (arrival of the pose in the Zenoh callback to the set
 leaving the socket) median, p90, p99 and max, the core's step time, and the deadline misses
 (latency above one control period, 10 ms). Goals (issue 7): median ≤ 1 ms, p99 ≤ 3 ms, no
 miss over 60 s. The machine is shared and has 2 cores: the emulator takes one of them.
+
+As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
+(:class:`~groundstation.station.commands.BlipResumer`); the resumes are counted, and so is
+the CPU time the hypervisor took from the VM during the flight (``cpu_steal_s``, from
+``/proc/stat``): the blips measured here were the emulator's own periods running 20-80 ms
+late, at the moments of steal.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import socket
 import tempfile
 from pathlib import Path
@@ -33,6 +40,7 @@ def run(
         stop_process,
         wait_for_port_owner,
     )
+    from groundstation.station.commands import BlipResumer
     from groundstation.station.config import load_station_config
     from groundstation.station.core import build_station_core
     from groundstation.station.recording import StationRecorder, open_station_log
@@ -66,9 +74,18 @@ def run(
                 for s in sinks:
                     s(inp, r, timing)
 
+            # As `groundstation fly` does: a hold that a mocap blip began is resumed (the
+            # 2-core VM stalls for 30-80 ms now and then; see BlipResumer), counted below.
+            resumer = BlipResumer(station, dash.pop_command if dash is not None else None)
+            steal0 = _cpu_steal_s()
             flight = fly_over_wire(
-                station, lockstep=False, on_step=on_step, on_packet=rec.on_packet
+                station,
+                lockstep=False,
+                on_step=on_step,
+                on_packet=rec.on_packet,
+                command_source=resumer,
             )
+            steal = _cpu_steal_s() - steal0
             log.close()
         finally:
             if dash is not None:
@@ -90,11 +107,24 @@ def run(
         "step_median_ms": float(np.median(step)),
         "solve_median_ms": 1e3 * float(np.median(track)),
         "deadline_misses": flight.deadline_misses,
+        "blip_resumes": resumer.resumed,
+        "cpu_steal_s": steal,
+        "loadavg_1min": os.getloadavg()[0],
         "landed": flight.landed,
     }
     if json_path:
         Path(json_path).write_text(json.dumps(result, indent=2))
     return result
+
+
+def _cpu_steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far (all CPUs), s; nan off Linux."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 if __name__ == "__main__":

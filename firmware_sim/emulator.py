@@ -55,7 +55,7 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.clock import LockstepClock, RealtimeClock
+from firmware_sim.clock import IdleGc, LockstepClock, RealtimeClock
 from firmware_sim.config import STRICT, find_config, load_toml
 from firmware_sim.firmware import Firmware, FirmwareOutput
 from firmware_sim.firmware.params import FirmwareParams, load_firmware
@@ -351,8 +351,8 @@ class Emulator:
         # Sanity: the endpoint must drive the same commander the core consults.
         ep.commander = core.commander
         self._emit()
-        self.clock.start(core.t_s)
         if self.config.lockstep:
+            self.clock.start(core.t_s)
             waited = False
             while not stop.is_set() and core.t_s < end - 1e-9:
                 ep.send_heartbeat_if_due()
@@ -368,16 +368,21 @@ class Emulator:
                     if self.on_period is not None:
                         self.on_period(core.t_s, core._x)
             return
-        while not stop.is_set() and core.t_s < end - 1e-9:
-            ep.poll(core.t_s, core._x)
-            ep.send_heartbeat_if_due()
-            core.tick()
-            self._emit()
-            if core.ticks % core.ticks_per_period == 0:
-                self.periods += 1
-                if self.on_period is not None:
-                    self.on_period(core.t_s, core._x)
-            self.clock.sleep_until(core.t_s)
+        # The collector runs between periods (IdleGc); its set-up collection happens before
+        # the clock restarts, so the first period is not late.
+        with IdleGc() as idle_gc:
+            self.clock.start(core.t_s)
+            while not stop.is_set() and core.t_s < end - 1e-9:
+                ep.poll(core.t_s, core._x)
+                ep.send_heartbeat_if_due()
+                core.tick()
+                self._emit()
+                if core.ticks % core.ticks_per_period == 0:
+                    self.periods += 1
+                    if self.on_period is not None:
+                        self.on_period(core.t_s, core._x)
+                    idle_gc.step()
+                self.clock.sleep_until(core.t_s)
 
     def _wait_for_mocap_subscriber(self, stop: threading.Event) -> None:
         """Before lockstep time first moves, let the ground station's Zenoh subscription

@@ -188,3 +188,37 @@ def test_argument_errors_are_clear():
         mpc.solve(np.zeros(6), p_ref[:-1], v_ref, a_ref, theta=theta())
     with pytest.raises(ValueError, match="n_in=9"):
         AccelMpc(cfg("rti"), KnodeLayout(hidden=2))
+
+
+@pytest.mark.parametrize("condensing", ["compiled", "numpy"])
+def test_unconstrained_first_gives_the_qp_solvers_answer_and_uses_it_only_when_feasible(
+    condensing,
+):
+    """The Riccati shortcut must return daqp's QP optimum: a closed loop that starts far from
+    the goal (ball and cone active, then λ > 0 in the next QP's Hessian) and settles (no
+    constraint active), flown with and without it, gives the same inputs at every step."""
+    th, sigma = theta(), np.array([0.2, -0.3, 0.5])
+    mpcs = {
+        first: AccelMpc(
+            cfg("rti", rti_unconstrained_first=first, rti_condensing=condensing),
+            LAYOUT,
+            with_l1=True,
+        )
+        for first in (True, False)
+    }
+    p_ref, v_ref, a_ref = refs(10, p=(3.0, -2.0, 1.5))
+    xs = {first: np.array([0.0, 0.0, 1.0, 0.3, 0.0, 0.0]) for first in mpcs}
+    dt = 0.05
+    for _ in range(80):
+        u0 = {}
+        for first, mpc in mpcs.items():
+            sol = mpc.solve(xs[first], p_ref, v_ref, a_ref, theta=th, sigma_hat=sigma)
+            assert sol.fallback == "none"
+            u0[first] = sol.u0
+            x = xs[first]
+            xs[first] = np.r_[x[:3] + x[3:] * dt + 0.5 * sol.u0 * dt**2, x[3:] + sol.u0 * dt]
+        np.testing.assert_allclose(u0[True], u0[False], rtol=0, atol=1e-8)
+    fast, plain = mpcs[True]._core.backend.qp, mpcs[False]._core.backend.qp
+    assert plain.n_unconstrained == 0 and plain.n_qp == 80
+    # Both paths were taken: the QP while saturated, the shortcut once settled.
+    assert fast.n_qp >= 3 and fast.n_unconstrained >= 40, (fast.n_qp, fast.n_unconstrained)

@@ -141,3 +141,52 @@ def test_realtime_mocap_rate_is_100hz_over_10s():
     assert rate == pytest.approx(100.0, rel=0.02)
     # Stamps are consecutive 10 ms instants (no drops with the default config).
     np.testing.assert_allclose(np.diff(s[in_window]), 0.01, atol=1e-6)
+
+
+def _rosbags_pose(stamp_s, p, q_xyzw, frame_id, little_endian=True) -> bytes:
+    from firmware_sim.mocap import POSE_TYPE, _typestore
+
+    ts = _typestore()
+    T = ts.types
+    sec, nanosec = divmod(round(stamp_s * 1e9), 1_000_000_000)
+    msg = T[POSE_TYPE](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
+        ),
+        pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+            orientation=T["geometry_msgs/msg/Quaternion"](
+                x=q_xyzw[0], y=q_xyzw[1], z=q_xyzw[2], w=q_xyzw[3]
+            ),
+        ),
+    )
+    return bytes(ts.serialize_cdr(msg, POSE_TYPE, little_endian=little_endian))
+
+
+@pytest.mark.parametrize("little_endian", [True, False])
+def test_struct_decoder_agrees_with_rosbags(little_endian):
+    """The fixed-layout decoder against rosbags' generic one: frame ids of every length
+    (each padding), both byte orders, negative and huge values; truncation is an error."""
+    from firmware_sim.mocap import POSE_TYPE, _typestore
+
+    rng = np.random.default_rng(3)
+    ts = _typestore()
+    for n in range(0, 19):
+        frame = "".join(rng.choice(list("abcxyz_/é"), n)) if n else ""
+        p = rng.normal(0, 100, 3)
+        q = rng.normal(0, 1, 4)
+        stamp = float(rng.integers(0, 2**31 - 1)) + 1e-9 * float(rng.integers(0, 10**9))
+        buf = _rosbags_pose(stamp, p, q, frame, little_endian)
+        ref = ts.deserialize_cdr(buf, POSE_TYPE)
+        got_stamp, got_p, got_q, got_frame = decode_pose_stamped(buf)
+        assert got_frame == ref.header.frame_id == frame
+        assert got_stamp == ref.header.stamp.sec + ref.header.stamp.nanosec * 1e-9
+        np.testing.assert_array_equal(got_p, [ref.pose.position.x, ref.pose.position.y,
+                                              ref.pose.position.z])  # fmt: skip
+        o = ref.pose.orientation
+        np.testing.assert_array_equal(got_q, [o.w, o.x, o.y, o.z])
+        for cut in (0, 3, 4, 10, 16, len(buf) - 8, len(buf) - 1):
+            with pytest.raises(ValueError):
+                decode_pose_stamped(buf[:cut])
+        with pytest.raises(ValueError):
+            decode_pose_stamped(buf + b"\x00" * 8)

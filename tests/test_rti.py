@@ -138,34 +138,39 @@ def test_cache_is_reused_and_theta_is_a_parameter(tmp_cache):
     c = cfg("rti")
     before = codegen.STATS.compiled
     first = FullStateMpc(c, NOMINAL, layout)
-    assert codegen.STATS.compiled == before + 1
+    # Two libraries: the stage functions (the model) and the structure (Riccati, condensing).
+    assert codegen.STATS.compiled == before + 2
     libs = sorted(tmp_cache.glob("*.so"))
-    assert len(libs) == 1
-    mtime = libs[0].stat().st_mtime_ns
+    assert len(libs) == 2
+    mtimes = [lib.stat().st_mtime_ns for lib in libs]
     loaded = codegen.STATS.loaded_from_cache
     second = FullStateMpc(c, NOMINAL, layout)
-    assert codegen.STATS.compiled == before + 1, "second construction recompiled"
-    assert codegen.STATS.loaded_from_cache > loaded  # the RTI and its backup QP both load it
-    assert libs[0].stat().st_mtime_ns == mtime
+    assert codegen.STATS.compiled == before + 2, "second construction recompiled"
+    assert codegen.STATS.loaded_from_cache == loaded + 2
+    assert [lib.stat().st_mtime_ns for lib in libs] == mtimes
     # New weights are a parameter: a different answer, still nothing compiled.
     x_ref = np.tile(hover_state((0.3, 0.0, 1.0)), (9, 1))
     u_ref = np.tile([HOVER_N, 0, 0, 0], (8, 1))
     a = first.solve(hover_state((0, 0, 1.0)), x_ref, u_ref, theta=random_theta(layout, 1))
     b = second.solve(hover_state((0, 0, 1.0)), x_ref, u_ref, theta=random_theta(layout, 2))
     assert not np.allclose(a.u0, b.u0)
-    assert codegen.STATS.compiled == before + 1
+    assert codegen.STATS.compiled == before + 2
 
 
 def test_cache_is_invalidated_when_the_network_layout_changes(tmp_cache):
     before = codegen.STATS.compiled
     FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=1))
     FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=2))
-    assert codegen.STATS.compiled == before + 2
-    assert len(list(tmp_cache.glob("*.so"))) == 2
+    # The second layout recompiles the stage functions; the structure library is shared.
+    assert codegen.STATS.compiled == before + 3
+    assert len(list(tmp_cache.glob("*.so"))) == 3
     # The nominal mass is baked into the code: changing it must not reuse the library.
     other = NominalParams(mass_kg=0.031, inertia_diag_kgm2=NOMINAL.inertia_diag_kgm2)
     FullStateMpc(cfg("rti"), other, KnodeLayout(hidden=1))
-    assert codegen.STATS.compiled == before + 3
+    assert codegen.STATS.compiled == before + 4
+    # A different horizon changes the structure too.
+    FullStateMpc(cfg("rti", horizon_steps=6), NOMINAL, KnodeLayout(hidden=1))
+    assert codegen.STATS.compiled == before + 6
 
 
 def test_without_a_compiler_the_uncompiled_path_gives_the_same_answer(monkeypatch):
@@ -198,3 +203,38 @@ def test_default_cache_dir_is_in_the_repo(monkeypatch):
     d = codegen.cache_dir()
     assert d.parts[-2:] == (".cache", "codegen")
     assert os.path.isdir(d.parents[1] / "groundstation")
+
+
+@pytest.mark.parametrize("condensing", ["numpy", "compiled"])
+def test_unconstrained_first_matches_the_qp_path_with_and_without_active_bounds(condensing):
+    """The full-state model: the Riccati shortcut's plan equals the condensed daqp plan on
+    the fixed problems (the climb saturates thrust, so there the QP must run), to 1e-9 of the
+    input range."""
+    layout = KnodeLayout(hidden=4)
+    kw = dict(theta=random_theta(layout), d_hat=np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+    mpcs = {
+        first: FullStateMpc(
+            cfg("rti", rti_unconstrained_first=first, rti_condensing=condensing),
+            NOMINAL,
+            layout,
+            True,
+        )
+        for first in (True, False)
+    }
+    u_range = np.array([0.575, 6e-3, 6e-3, 1.5e-3])
+    paths = []
+    for x0, x_ref, u_ref in fixed_problems():
+        sols = {}
+        for first, mpc in mpcs.items():
+            mpc.reset()
+            qp = mpc._core.backend.qp
+            before = qp.n_unconstrained
+            sols[first] = mpc.solve(x0, x_ref, u_ref, **kw)
+            if first:
+                paths.append("riccati" if qp.n_unconstrained > before else "qp")
+        np.testing.assert_allclose(
+            sols[True].u_traj / u_range, sols[False].u_traj / u_range, rtol=0, atol=1e-9
+        )
+        np.testing.assert_allclose(sols[True].x_traj, sols[False].x_traj, rtol=0, atol=1e-9)
+    assert paths[2] == "qp", paths  # thrust saturated
+    assert "riccati" in paths, paths

@@ -82,6 +82,9 @@ class AccelMpcConfig:
     rti_condensing: Literal["auto", "numpy", "compiled"] = "auto"
     """Condensing of the daqp path: compiled C (faster for the 6-state model) or numpy
     (faster for the 13-state one); ``auto`` picks by state size, as measured."""
+    rti_unconstrained_first: bool = True
+    """daqp path: try the QP's unconstrained optimum (compiled Riccati recursion) first and
+    call daqp only when it violates a constraint (see ``MpcConfig``)."""
     qp_solver: Literal["hpipm", "osqp", "qrqp", "daqp"] = "daqp"
     budget_s: PositiveFloat = 0.01
     """Wall-clock budget per step, s."""

@@ -122,10 +122,14 @@ class MpcConfig:
     points (KKT points of eq. 4) and makes iterating to convergence from a cold start robust
     when the moments are cheap and the model is nonlinear."""
     rti_step_tol: NonNegFloat = 0.0
+    """RTI stops iterating early once max |Δu| falls below this (0: always all iterations)."""
     rti_condensing: Literal["auto", "numpy", "compiled"] = "auto"
     """Condensing of the daqp path: compiled C (faster for the 6-state model) or numpy
     (faster for the 13-state one); ``auto`` picks by state size, as measured."""
-    """RTI stops iterating early once max |Δu| falls below this (0: always all iterations)."""
+    rti_unconstrained_first: bool = True
+    """daqp path: first solve the QP without its inequality constraints (a compiled Riccati
+    recursion) and keep that solution when it satisfies them all, which makes it the QP's
+    exact optimum (the QP is strictly convex); condense and call daqp only otherwise."""
     qp_solver: Literal["hpipm", "osqp", "qrqp", "daqp"] = "daqp"
     """QP solver of the RTI back-end (a CasADi ``conic`` plugin; daqp gets the condensed QP)."""
     qp_backup_solver: Literal["hpipm", "osqp", "qrqp", "none"] = "hpipm"

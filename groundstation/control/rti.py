@@ -37,6 +37,7 @@ N = 20, per step: daqp 1.6 ms, hpipm 2.3, osqp 3.0, qrqp 4.1):
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from typing import Any
 
@@ -130,24 +131,39 @@ class RtiBackend:
             )
             hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
 
-        def compile_all(functions: list[ca.Function]) -> dict[str, ca.Function]:
+        def compile_all(functions: list[ca.Function], prefix: str) -> dict[str, ca.Function]:
             return compile_functions(
-                ocp.name, functions, enabled=bool(config.codegen), flags=tuple(config.codegen_flags)
+                prefix, functions, enabled=bool(config.codegen), flags=tuple(config.codegen_flags)
             )
 
+        # Two libraries: the stage functions (they hold the model, so a new network layout
+        # or nominal mass recompiles them) and, for the condensed path, the structure
+        # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
+        stage = compile_all([f for f in (lin_map, hlin_map) if f is not None], ocp.name)
+        self.stage_functions = stage
+        lin_map = stage[lin_map.name()]
+        hlin_map = None if hlin_map is None else stage[hlin_map.name()]
         if config.qp_solver in CONDENSED_SOLVERS:
             mode = config.rti_condensing
             if mode == "auto":  # measured: see _CondensedQp._numpy_condense
                 mode = "compiled" if nx <= 6 else "numpy"
-            self.qp = _CondensedQp(ocp, config.qp_solver, lin_map, hlin_map, compile_all, mode)
+            self.qp = _CondensedQp(
+                ocp,
+                config.qp_solver,
+                lin_map,
+                hlin_map,
+                lambda fns: compile_all(fns, _structure_tag(ocp)),
+                mode,
+                unconstrained_first=bool(getattr(config, "rti_unconstrained_first", True)),
+            )
         else:
-            self.qp = _SparseQp(ocp, config.qp_solver, lin_map, hlin_map, compile_all)
+            self.qp = _SparseQp(ocp, config.qp_solver, lin_map, hlin_map)
         # A second QP solver for the same linearisation, tried when the first one fails.
         backup = getattr(config, "qp_backup_solver", "none")
         self.backup_qp = None
         self.n_backup_used = 0
         if backup != "none" and backup != config.qp_solver:
-            self.backup_qp = _SparseQp(ocp, backup, lin_map, hlin_map, compile_all)
+            self.backup_qp = _SparseQp(ocp, backup, lin_map, hlin_map)
 
     def solve(
         self,
@@ -195,12 +211,9 @@ class _SparseQp:
     Assembly is one MX function; the QP is called apart so its status can be read.
     """
 
-    def __init__(self, ocp: OcpDefinition, solver: str, lin_map, hlin_map, compile_all) -> None:
+    def __init__(self, ocp: OcpDefinition, solver: str, lin_map, hlin_map) -> None:
+        """``lin_map``, ``hlin_map``: the (compiled) stage functions mapped over the horizon."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
-        compiled = compile_all([f for f in (lin_map, hlin_map) if f is not None])
-        lin_map = compiled[lin_map.name()]
-        hlin_map = None if hlin_map is None else compiled[hlin_map.name()]
-        self.stage_functions = compiled
         # --- one QP iteration as an MX function ----------------------------------------------
         # x_0 is the measurement, not a QP variable: z = [u_0, x_1, u_1, …, x_N] (nx_0 = 0 in
         # HPIPM's terms; an IPM handles a fixed variable x_0 = x(k) poorly).
@@ -286,14 +299,20 @@ class _CondensedQp:
         H = 2 (Γᵀ W Γ + R̄),   g = 2 (Γᵀ W (s − X_r) − R̄ U_r)
 
     Γ comes from a forward recursion and ``Γᵀ W Γ``, ``Γᵀ W e`` from a backward one
-    (``V_i = W_i Γ_i + A_iᵀ V_{i+1}``, ``H_j = B_jᵀ V_{j+1}``), O(N² nx² nu) in all. Linearization
-    and condensing are one CasADi function, compiled to C together with the stage Jacobians;
-    for N = 20, nx = 13, nu = 4 the dense QP has 80 variables. Inputs are scaled to O(1) by
-    their half range (moments are ~1e-3 N·m) so the QP is well conditioned. The compiled
-    functions and the QP are evaluated through CasADi function buffers, which read and write
-    numpy arrays in place. CasADi reports no solver status through a buffer, so success is
-    decided here by checking the QP's KKT conditions (:meth:`_kkt_ok`), independently of the
-    solver.
+    (``V_i = W_i Γ_i + A_iᵀ V_{i+1}``, ``H_j = B_jᵀ V_{j+1}``), O(N² nx² nu) in all. For
+    N = 20, nx = 13, nu = 4 the dense QP has 80 variables. Inputs are scaled to O(1) by their
+    half range (moments are ~1e-3 N·m) so the QP is well conditioned.
+
+    Each iteration evaluates the compiled stage functions (dynamics, Jacobians, constraint
+    linearization) into numpy buffers, then, with ``rti_unconstrained_first``, solves the QP
+    without its inequalities by a compiled Riccati recursion (:func:`_riccati_function`,
+    O(N nx³)). If that solution satisfies every inequality it *is* the QP's optimum (the QP
+    is strictly convex, all multipliers zero) and nothing else runs; otherwise the QP is
+    condensed (compiled C for the 6-state model, numpy for the 13-state one:
+    ``rti_condensing``) and solved by daqp. Compiled functions and the QP are evaluated
+    through CasADi function buffers, which read and write numpy arrays in place. CasADi
+    reports no solver status through a buffer, so daqp's success is decided here by checking
+    the QP's KKT conditions (:meth:`_kkt_ok`), independently of the solver.
     """
 
     def __init__(
@@ -302,23 +321,30 @@ class _CondensedQp:
         solver: str,
         lin_map,
         hlin_map,
-        compile_all,
+        compile_structure,
         mode: str = "compiled",
+        unconstrained_first: bool = True,
     ) -> None:
+        """``lin_map``, ``hlin_map``: the (compiled) stage functions mapped over the horizon;
+        ``compile_structure(functions)`` compiles the Riccati and condensing functions."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
         self.mode = mode
         self.ocp, self.n, self.nx, self.nu, self.nh = ocp, n, nx, nu, nh
         half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
         self.scale = np.tile(np.where(np.isfinite(half_range), half_range, 1.0), n)
+        functions = []
+        riccati = _riccati_function(ocp) if unconstrained_first else None
+        if riccati is not None:
+            functions.append(riccati)
         if mode == "compiled":
-            condense, predict = _condensing_functions(ocp, lin_map, hlin_map, self.scale)
-            compiled = compile_all([condense, predict])
+            condense, predict = _condensing_functions(ocp, self.scale)
+            functions += [condense, predict]
+        compiled = compile_structure(functions) if functions else {}
+        if mode == "compiled":
             condense, predict = compiled[condense.name()], compiled[predict.name()]
             a_sp = condense.sparsity_out(condense.index_out("a"))
         else:
-            compiled = compile_all([f for f in (lin_map, hlin_map) if f is not None])
             a_sp = ca.diagcat(*([ca.Sparsity.dense(nh, nu)] * n)) if nh else ca.Sparsity(0, n * nu)
-        self.stage_functions = compiled
         nz = n * nu
         self._qp = ca.conic(
             f"{ocp.name}_qp_dense",
@@ -326,11 +352,17 @@ class _CondensedQp:
             {"h": ca.Sparsity.dense(nz, nz), "a": a_sp},
             qp_solver_options(solver, n, nx, nu, nh),
         )
+        self.n_unconstrained = 0
+        """Iterations answered by the unconstrained optimum (no QP solver call)."""
+        self.n_qp = 0
+        """Iterations that condensed the QP and called the solver."""
         # Buffers. CasADi is column-major, so a (rows, cols) CasADi matrix is a C-order numpy
         # array of shape (cols, rows).
         self.X_lin, self.U_lin = np.zeros((n, nx)), np.zeros((n, nu))
         self.params = np.zeros(ocp.n_params)
         self.Xr, self.Ur = np.zeros((n + 1, nx)), np.zeros((n, nu))
+        self.F, self.A = np.zeros((n, nx)), np.zeros((n * nx, nx))
+        self.B = np.zeros((n * nu, nx))
         self.H, self.g = np.zeros((nz, nz)), np.zeros(nz)
         self.s = np.zeros(n * nx)
         self.a_nz = np.zeros(a_sp.nnz())
@@ -339,35 +371,41 @@ class _CondensedQp:
         self.ubz = np.tile(ocp.u_ub, n) / self.scale
         self.z0, self.z = np.zeros(nz), np.zeros(nz)
         self.lam_a, self.lam_x, self.cost = np.zeros(n * nh), np.zeros(nz), np.zeros(1)
-        self.lam_h = np.zeros(n * nh)  # multipliers of h from the last good QP
+        self.lam_h = np.zeros(n * nh)  # multipliers of h from the last QP, for ∇²(λᵀh)
         self.X_pred = np.zeros((n, nx))
+        self.U_free, self.viol = np.zeros((n, nu)), np.zeros(1)
+        self._lin = _bind(
+            lin_map,
+            {"x": self.X_lin, "u": self.U_lin, "p": self.params},
+            {"x_next": self.F, "A": self.A, "B": self.B},
+        )
+        # What the Riccati recursion and the compiled condensing read.
+        data = {"F": self.F, "A": self.A, "B": self.B, "Xl": self.X_lin, "Ul": self.U_lin}
+        data |= {"Xr": self.Xr, "Ur": self.Ur}
+        self._hlin = None
+        if nh:
+            self.Hk, self.Jk = np.zeros((n, nh)), np.zeros((n * nu, nh))
+            self.H_lag = np.zeros((n * nu, nu))
+            self._hlin = _bind(
+                hlin_map,
+                {"u": self.U_lin, "lam": self.lam_h},
+                {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
+            )
+            data |= {"Hk": self.Hk, "Jk": self.Jk, "Hlag": self.H_lag}
+        self._riccati = None
+        if riccati is not None:
+            out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
+            self._riccati = _bind(compiled[riccati.name()], data, out)
         if mode == "compiled":
             self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
-            inputs = {"Xl": self.X_lin, "Ul": self.U_lin, "P": self.params}
-            inputs |= {"Xr": self.Xr, "Ur": self.Ur, "lam": self.lam_h}
             outputs = {"H": self.H, "g": self.g, "G": self.G, "s": self.s, "a": self.a_nz}
             outputs |= {"lba": self.lba, "uba": self.uba}
-            self._condense = _bind(condense, inputs, outputs)
+            self._condense = _bind(condense, data, outputs)
             self._predict = _bind(
                 predict, {"z": self.z, "G": self.G, "s": self.s}, {"X": self.X_pred}
             )
         else:
-            self.F, self.A = np.zeros((n, nx)), np.zeros((n * nx, nx))
-            self.B = np.zeros((n * nu, nx))
             self.G3 = np.zeros((n, nx, nz))
-            self._lin = _bind(
-                compiled[lin_map.name()],
-                {"x": self.X_lin, "u": self.U_lin, "p": self.params},
-                {"x_next": self.F, "A": self.A, "B": self.B},
-            )
-            if nh:
-                self.Hk, self.Jk = np.zeros((n, nh)), np.zeros((n * nu, nh))
-                self.H_lag = np.zeros((n * nu, nu))
-                self._hlin = _bind(
-                    compiled[hlin_map.name()],
-                    {"u": self.U_lin, "lam": self.lam_h},
-                    {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
-                )
             self._condense = self._numpy_condense
             self._predict = self._numpy_predict
         qp_in = {"h": self.H, "g": self.g, "a": self.a_nz, "lba": self.lba, "uba": self.uba}
@@ -383,6 +421,18 @@ class _CondensedQp:
         self.params[:] = params
         self.Xr[:] = Xr.T
         self.Ur[:] = Ur.T
+        self._lin()
+        if self._hlin is not None:
+            self._hlin()
+        if self._riccati is not None:
+            self._riccati()
+            # viol is the largest constraint violation (≤ 0: all satisfied); the sum is a
+            # cheap test that no NaN or inf slipped through (C's fmax drops a NaN).
+            if self.viol[0] <= 0.0 and np.isfinite(self.U_free.sum() + self.X_pred.sum()):
+                self.n_unconstrained += 1
+                self.lam_h[:] = 0.0
+                return np.column_stack([x0, self.X_pred.T]), self.U_free.T.copy(), True, "ok"
+        self.n_qp += 1
         self._condense()
         np.clip(self.U_lin.ravel() / self.scale, self.lbz, self.ubz, out=self.z0)
         self.z[:] = np.nan
@@ -403,7 +453,6 @@ class _CondensedQp:
         2-core machine). Only the columns that can be non-zero are multiplied.
         """
         n, nx, nu, nh = self.n, self.nx, self.nu, self.nh
-        self._lin()
         A3 = self.A.reshape(n, nx, nx).transpose(0, 2, 1)  # A3[k] = ∂x_{k+1}/∂x_k
         B3 = self.B.reshape(n, nu, nx).transpose(0, 2, 1)
         c = self.F - np.einsum("kij,kj->ki", B3, self.U_lin)
@@ -433,12 +482,11 @@ class _CondensedQp:
                 v = w[j - 1] * e[j - 1] + A3[j].T @ v
         H[:] = np.tril(H) + np.tril(H, -1).T
         if nh:
-            self._hlin()
+            L3 = self.H_lag.reshape(n, nu, nu)  # symmetric: ∇²(λᵀh) at stage k
             for k in range(n):
-                # H is half the QP Hessian (doubled below); H_lag is the full ∇²(λᵀh).
-                H[k * nu : (k + 1) * nu, k * nu : (k + 1) * nu] += (
-                    0.5 * self.H_lag[k * nu : (k + 1) * nu]
-                )
+                # ½ Δuᵀ L Δu with Δu = u − ū: ½ L on the (half) Hessian, −½ L ū on g.
+                H[k * nu : (k + 1) * nu, k * nu : (k + 1) * nu] += 0.5 * L3[k]
+            g -= 0.5 * np.einsum("kij,kj->ki", L3, self.U_lin).ravel()
         r = np.tile(self.ocp.r_diag, n)
         H[np.diag_indices_from(H)] += r
         g -= r * self.Ur.ravel()
@@ -502,18 +550,129 @@ def _bind(fn: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.
     return evaluate
 
 
-def _condensing_functions(ocp: OcpDefinition, lin_map, hlin_map, scale: np.ndarray):
-    """``condense(Xl, Ul, P, Xr, Ur) -> (H, g, G, s, a, lba, uba)`` and
+def _structure_tag(ocp: OcpDefinition) -> str:
+    """Name of the structure functions: they depend on the OCP's sizes, weights and bounds,
+    not on its model, so OCPs that differ only in the model share one compiled library. The
+    digest keeps the C symbols of different structures distinct within one process."""
+    h = hashlib.sha256(repr((ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh)).encode())
+    for a in (ocp.q_diag, ocp.r_diag, ocp.p_diag, ocp.u_lb, ocp.u_ub):
+        h.update(np.asarray(a, dtype=float).tobytes())
+    if ocp.nh:
+        h.update(np.asarray(ocp.h_lb, dtype=float).tobytes())
+        h.update(np.asarray(ocp.h_ub, dtype=float).tobytes())
+    return f"rti_{ocp.nx}x{ocp.nu}x{ocp.nh}_n{ocp.horizon_steps}_{h.hexdigest()[:10]}"
+
+
+def _stage_data_symbols(ocp: OcpDefinition):
+    """MX inputs of the structure functions: the stage linearization (outputs of the
+    compiled stage functions) and the linearization point and references, as columns."""
+    n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+    sym = {
+        "F": ca.MX.sym("F", nx, n),
+        "A": ca.MX.sym("A", nx, nx * n),
+        "B": ca.MX.sym("B", nx, nu * n),
+        "Xl": ca.MX.sym("Xl", nx, n),
+        "Ul": ca.MX.sym("Ul", nu, n),
+        "Xr": ca.MX.sym("Xr", nx, n + 1),
+        "Ur": ca.MX.sym("Ur", nu, n),
+    }
+    if nh:
+        sym |= {
+            "Hk": ca.MX.sym("Hk", nh, n),
+            "Jk": ca.MX.sym("Jk", nh, nu * n),
+            "Hlag": ca.MX.sym("Hlag", nu, nu * n),
+        }
+    return sym
+
+
+def _riccati_function(ocp: OcpDefinition) -> ca.Function:
+    """``riccati(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag]) -> (U, X, viol)``: the optimum of
+    the linearized QP without its inequalities, by a backward Riccati recursion and a forward
+    rollout, and the largest violation of the inequalities there (≤ 0: all hold).
+
+    Value function ``V_k(x) = xᵀ S_k x + 2 s_kᵀ x``, from ``S_N = P``, ``s_N = −P x_r,N``.
+    With ``x_{k+1} = A x + B u + c``, ``c = F − A x̄ − B ū`` and the input cost
+    ``uᵀ R̃ u − 2 r̃ᵀ u`` (``R̃ = R + ½ L``, ``r̃ = R u_r + ½ L ū``, ``L = ∇²(λᵀh)``)::
+
+        w = S c + s,  Q_uu = R̃ + Bᵀ S B,  Q_ux = Bᵀ S A,  q_u = Bᵀ w − r̃
+        u = K x + k,  K = −Q_uu⁻¹ Q_ux,  k = −Q_uu⁻¹ q_u
+        S ← Q + Aᵀ S A + Q_uxᵀ K,  s ← Aᵀ w − Q x_r + Q_uxᵀ k
+    """
+    n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+    sym = _stage_data_symbols(ocp)
+    F, A, B, Xl, Ul, Xr, Ur = (sym[k] for k in ("F", "A", "B", "Xl", "Ul", "Xr", "Ur"))
+    Q, R, P = (ca.DM(np.diag(d)) for d in (ocp.q_diag, ocp.r_diag, ocp.p_diag))
+    # Q_uu is small (nu × nu) and positive definite: solved symbolically, inlined.
+    M = ca.SX.sym("M", nu, nu)
+    rhs = ca.SX.sym("rhs", nu, nx + 1)
+    small_solve = ca.Function(f"{_structure_tag(ocp)}_small_solve", [M, rhs], [ca.solve(M, rhs)])
+    As = [A[:, k * nx : (k + 1) * nx] for k in range(n)]
+    Bs = [B[:, k * nu : (k + 1) * nu] for k in range(n)]
+    cs = [F[:, k] - ca.mtimes(As[k], Xl[:, k]) - ca.mtimes(Bs[k], Ul[:, k]) for k in range(n)]
+    S, s = ca.MX(P), -ca.mtimes(P, Xr[:, n])
+    gains = [None] * n
+    for k in range(n - 1, -1, -1):
+        Rt, rt = ca.MX(R), ca.mtimes(R, Ur[:, k])
+        if nh:
+            L = sym["Hlag"][:, k * nu : (k + 1) * nu]
+            Rt, rt = Rt + 0.5 * L, rt + 0.5 * ca.mtimes(L, Ul[:, k])
+        w = ca.mtimes(S, cs[k]) + s
+        SB = ca.mtimes(S, Bs[k])
+        Quu = Rt + ca.mtimes(Bs[k].T, SB)
+        Qux = ca.mtimes(SB.T, As[k])
+        qu = ca.mtimes(Bs[k].T, w) - rt
+        sol = small_solve(Quu, ca.horzcat(Qux, qu))
+        K, kff = -sol[:, :nx], -sol[:, nx]
+        gains[k] = (K, kff)
+        if k > 0:
+            S = Q + ca.mtimes([As[k].T, S, As[k]]) + ca.mtimes(Qux.T, K)
+            S = 0.5 * (S + S.T)
+            s = ca.mtimes(As[k].T, w) - ca.mtimes(Q, Xr[:, k]) + ca.mtimes(Qux.T, kff)
+    x = Xl[:, 0]
+    us, xs = [], []
+    for k in range(n):
+        K, kff = gains[k]
+        u = ca.mtimes(K, x) + kff
+        x = ca.mtimes(As[k], x) + ca.mtimes(Bs[k], u) + cs[k]
+        us.append(u)
+        xs.append(x)
+    U, X = ca.horzcat(*us), ca.horzcat(*xs)
+    # Violations of the finite bounds only (an infinite bound can not be violated).
+    viol = [ca.MX(-1.0)]
+    for i in range(nu):
+        if np.isfinite(ocp.u_lb[i]):
+            viol.append(ocp.u_lb[i] - U[i, :].T)
+        if np.isfinite(ocp.u_ub[i]):
+            viol.append(U[i, :].T - ocp.u_ub[i])
+    if nh:
+        Hk, Jk = sym["Hk"], sym["Jk"]
+        h_lin = ca.horzcat(
+            *[
+                Hk[:, k] + ca.mtimes(Jk[:, k * nu : (k + 1) * nu], us[k] - Ul[:, k])
+                for k in range(n)
+            ]
+        )
+        for i in range(nh):
+            if np.isfinite(ocp.h_lb[i]):
+                viol.append(ocp.h_lb[i] - h_lin[i, :].T)
+            if np.isfinite(ocp.h_ub[i]):
+                viol.append(h_lin[i, :].T - ocp.h_ub[i])
+    return ca.Function(
+        f"{_structure_tag(ocp)}_riccati",
+        list(sym.values()),
+        [U, X, ca.mmax(ca.vertcat(*viol))],
+        list(sym.keys()),
+        ["U", "X", "viol"],
+    )
+
+
+def _condensing_functions(ocp: OcpDefinition, scale: np.ndarray):
+    """``condense(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag]) -> (H, g, G, s, a, lba, uba)`` and
     ``predict(z, G, s) -> X``, in scaled inputs ``z = U / scale`` (see :class:`_CondensedQp`)."""
     n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
     nz = n * nu
-    Xl = ca.MX.sym("Xl", nx, n)
-    Ul = ca.MX.sym("Ul", nu, n)
-    P = ca.MX.sym("P", ocp.n_params)
-    Xr = ca.MX.sym("Xr", nx, n + 1)
-    Ur = ca.MX.sym("Ur", nu, n)
-    lam = ca.MX.sym("lam", nh, n)
-    F, A, B = lin_map(Xl, Ul, P)
+    sym = _stage_data_symbols(ocp)
+    F, A, B, Xl, Ul, Xr, Ur = (sym[k] for k in ("F", "A", "B", "Xl", "Ul", "Xr", "Ur"))
     As = [A[:, k * nx : (k + 1) * nx] for k in range(n)]
     Bs = [B[:, k * nu : (k + 1) * nu] for k in range(n)]
     W = [ca.DM(ca.Sparsity.diag(nx), ocp.q_diag)] * (n - 1) + [
@@ -544,10 +703,13 @@ def _condensing_functions(ocp: OcpDefinition, lin_map, hlin_map, scale: np.ndarr
     r = np.tile(ocp.r_diag, n)
     Hc = ca.vertcat(*H_rows)
     Hc = 0.5 * (Hc + Hc.T) + ca.DM(ca.Sparsity.diag(nz), r)
-    if nh:
-        Hk, Jk, Hlag = hlin_map(Ul, lam)
-        Hc = Hc + 0.5 * ca.diagcat(*[Hlag[:, k * nu : (k + 1) * nu] for k in range(n)])
     gc = ca.vertcat(*g_rows) - r * ca.vec(Ur)
+    if nh:
+        # ½ Δuᵀ L Δu with Δu = u − ū: ½ L on the (half) Hessian, −½ L ū on g.
+        Hk, Jk, Hlag = sym["Hk"], sym["Jk"], sym["Hlag"]
+        Ls = [Hlag[:, k * nu : (k + 1) * nu] for k in range(n)]
+        Hc = Hc + 0.5 * ca.diagcat(*Ls)
+        gc = gc - 0.5 * ca.vertcat(*[ca.mtimes(Ls[k], Ul[:, k]) for k in range(n)])
     S = ca.DM(ca.Sparsity.diag(nz), scale)
     H_out = ca.densify(2.0 * ca.mtimes(ca.mtimes(S, Hc), S))
     g_out = 2.0 * scale * gc
@@ -564,17 +726,18 @@ def _condensing_functions(ocp: OcpDefinition, lin_map, hlin_map, scale: np.ndarr
     else:
         outputs += [ca.MX(0, nz), ca.MX(0, 1), ca.MX(0, 1)]
     condense = ca.Function(
-        f"{ocp.name}_condense",
-        [Xl, Ul, P, Xr, Ur, lam],
+        f"{_structure_tag(ocp)}_condense",
+        list(sym.values()),
         outputs,
-        ["Xl", "Ul", "P", "Xr", "Ur", "lam"],
+        list(sym.keys()),
         ["H", "g", "G", "s", "a", "lba", "uba"],
     )
     z = ca.MX.sym("z", nz)
     Gs = ca.MX.sym("G", condense.sparsity_out(2))
     ss = ca.MX.sym("s", n * nx)
     X = ca.reshape(ca.mtimes(Gs, scale * z) + ss, nx, n)
-    predict = ca.Function(f"{ocp.name}_predict", [z, Gs, ss], [X], ["z", "G", "s"], ["X"])
+    name = f"{_structure_tag(ocp)}_predict"
+    predict = ca.Function(name, [z, Gs, ss], [X], ["z", "G", "s"], ["X"])
     return condense, predict
 
 

@@ -24,8 +24,6 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from firmware_sim.mocap import decode_pose_stamped, mocap_key, zenoh_loopback_config
 from groundstation.station.core import PoseSample
 
@@ -56,11 +54,14 @@ def validate_pose(
         return "malformed"
     if frame != frame_id:
         return "wrong_frame"
-    if not (math.isfinite(stamp) and np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+    # Plain floats: this runs in the Zenoh callback, on the latency path, where a handful
+    # of small numpy calls cost more than the decoding.
+    p_list, q_list = p.tolist(), q.tolist()
+    if not all(map(math.isfinite, (stamp, *p_list, *q_list))):
         return "non_finite"
-    if np.max(np.abs(p)) > max_abs_position_m:
+    if max(map(abs, p_list)) > max_abs_position_m:
         return "out_of_range"
-    norm = math.hypot(*q)  # no overflow warning for a huge (finite) quaternion
+    norm = math.hypot(*q_list)  # no overflow warning for a huge (finite) quaternion
     if abs(norm - 1.0) > quat_norm_tol:
         return "non_unit_quaternion"
     if last_stamp_s is not None and stamp <= last_stamp_s:

@@ -27,6 +27,7 @@ signs everything it sends and accepts only correctly signed, fresh frames
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_sim.clock import IdleGc
 from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.link.mocap_subscriber import MocapSubscriber
 from groundstation.station.core import ImuSample, StationCore, StationInputs, StepRecord
@@ -118,7 +120,8 @@ def fly_over_wire(
     link = MavlinkClient(
         cfg.mavlink, cfg.system_id, cfg.component_id, on_packet=on_packet, signing=signing
     )
-    with mocap.open(), link.open():
+    idle_gc = IdleGc()
+    with mocap.open(), link.open(), idle_gc if not lockstep else contextlib.nullcontext():
         if not link.wait(lambda: link.heartbeat_arrival_s is not None, connect_timeout_s):
             hint = ""
             if signing is not None:
@@ -155,9 +158,7 @@ def fly_over_wire(
                 t_now = t_sim
             else:
                 got = mocap.wait_newer(last_stamp, T)
-                link.poll()
                 t_now = time.monotonic() - t0_wall
-            link.send_heartbeat_if_due()
             new = got is not None and (last_stamp is None or got.pose.stamp_s > last_stamp)
             pose = got.pose if new else None
             if new:
@@ -195,6 +196,10 @@ def fly_over_wire(
             elif lockstep and rec.action is None and not station.finished:
                 link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
             latency = time.monotonic() - got.arrival_s if new else float("nan")
+            # Telemetry in and heartbeat out after the setpoint, off the latency path: the
+            # next step uses the newest IMU sample received by now (lockstep waited for it).
+            link.poll()
+            link.send_heartbeat_if_due()
             timing = StepTiming(
                 latency,
                 step_wall,
@@ -212,6 +217,8 @@ def fly_over_wire(
                 flight.timing.append(timing)
             if on_step is not None:
                 on_step(inp, rec, timing)
+            if not lockstep:
+                idle_gc.step()
             k += 1
             out_of_time = max_duration_s is not None and t_now >= max_duration_s
             if rec.action == "land" or station.phase == "done" or out_of_time:
