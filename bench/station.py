@@ -32,7 +32,10 @@ def run(
     duration_s: float = 60.0,
     controller: str = "l1_knode_mpc_int",
     dashboard: bool = False,
+    pin: bool = False,
 ) -> dict:
+    """One benchmark flight (module docstring). ``pin``: the station on the last CPU, the
+    emulator on the others (restored afterwards)."""
     from groundstation.station.app import (
         free_port,
         start_emulator,
@@ -54,7 +57,15 @@ def run(
         zenoh_port=zport,
         mavlink_port=mport,
     )
-    proc = start_emulator(mport, zport, scenario="payload_2g")
+    cpus_before = os.sched_getaffinity(0)
+    emulator_cpus = None
+    if pin:
+        cpus = sorted(cpus_before)
+        if len(cpus) < 2:
+            raise SystemExit("--pin needs at least 2 CPUs")
+        emulator_cpus = set(cpus[:-1])
+        os.sched_setaffinity(0, {cpus[-1]})
+    proc = start_emulator(mport, zport, scenario="payload_2g", cpus=emulator_cpus)
     dash = None
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -91,6 +102,7 @@ def run(
             if dash is not None:
                 dash.stop()
             stop_process(proc)
+            os.sched_setaffinity(0, cpus_before)
     lat = flight.latencies_s() * 1e3
     step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
     track = [r.command.solve_time_s for r in flight.records if r.command is not None]
@@ -99,6 +111,7 @@ def run(
         "controller": controller,
         "duration_s": duration_s,
         "dashboard": dashboard,
+        "pinned": pin,
         "steps": len(flight.records),
         "latency_median_ms": float(np.median(lat)),
         "latency_p90_ms": float(np.percentile(lat, 90)),

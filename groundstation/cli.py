@@ -144,6 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
     station.add_argument("--json", default=None)
     station.add_argument("--duration", type=_positive_float, default=60.0, help="trajectory s")
     station.add_argument("--controller", default="l1_knode_mpc_int")
+    station.add_argument(
+        "--pin",
+        action="store_true",
+        help="run the station on the last CPU and the emulator on the others (as if the "
+        "vehicle were its own computer); Linux only",
+    )
     station.set_defaults(func=_cmd_bench_station)
     return parser
 
@@ -153,7 +159,10 @@ def _cmd_bench_station(args: argparse.Namespace) -> int:
     from bench.station import run
 
     print(
-        json.dumps(run(args.json, duration_s=args.duration, controller=args.controller), indent=2)
+        json.dumps(
+            run(args.json, duration_s=args.duration, controller=args.controller, pin=args.pin),
+            indent=2,
+        )
     )
     return 0
 

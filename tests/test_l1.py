@@ -641,3 +641,31 @@ def test_form_and_sample_time_are_checked():
         L1Translational(load_l1_config("sim"), 0.01)
     with pytest.raises(ValueError, match="positive number of seconds"):
         L1Adaptive(load_l1_config("sim"), NOM, 0.0)
+
+
+def test_closed_form_dopri5_of_a_linear_ode_equals_the_stage_by_stage_step():
+    """The L1 predictor's linear ODE y' = r(t) + a ⊙ y: the closed-form Dormand–Prince step
+    and :func:`dopri5_step` agree to rounding, for tabulated and for constant forcing, and
+    both match the exact solution to the method's order for a smooth r."""
+    from firmware_sim.physics.integrators import DP5_NODES, LinearDopri5, dopri5_step
+
+    rng = np.random.default_rng(5)
+    h = 0.01
+    a = np.array([-2.0, -0.5, -40.0])
+    lin = LinearDopri5(a, h)
+    for _ in range(20):
+        y0 = rng.normal(0, 1, 3)
+        table = rng.normal(0, 3, (len(DP5_NODES), 3))
+        rows = {c * h: table[i] for i, c in enumerate(DP5_NODES)}
+        ref = dopri5_step(lambda t, y, rows=rows: rows[t] + a * y, 0.0, y0, h)
+        np.testing.assert_allclose(lin.step(y0, table), ref, rtol=1e-13, atol=1e-15)
+        r = table[0]
+        ref_c = dopri5_step(lambda t, y, r=r: r + a * y, 0.0, y0, h)
+        np.testing.assert_allclose(lin.step_constant(y0, r), ref_c, rtol=1e-13, atol=1e-15)
+    # r(t) = cos(t): exact y(h) of y' = cos t + a y, y(0) = y0.
+    y0 = np.array([0.3, -0.2, 1.0])
+    forcing = np.cos(np.array(DP5_NODES) * h)[:, None] * np.ones(3)
+    exact = (y0 + a / (a**2 + 1)) * np.exp(a * h) + (np.sin(h) - a * np.cos(h)) / (a**2 + 1)
+    got = lin.step(y0, forcing)
+    np.testing.assert_allclose(got[:2], exact[:2], rtol=0, atol=1e-11)
+    np.testing.assert_allclose(got[2], exact[2], rtol=0, atol=(40 * h) ** 6 / 720)  # a h = -0.4

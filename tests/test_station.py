@@ -201,6 +201,25 @@ def test_in_process_lockstep_flight_tracks_the_circle(controller):
     assert np.all(np.isfinite(sp))
 
 
+def test_prepare_between_steps_changes_nothing():
+    """The realtime runner's idle-time ``prepare()`` precomputes the next reference: a flight
+    with it (a mocap loss and hold included) is bit-identical to one without."""
+    setpoints = {}
+    for prepared in (False, True):
+        station = build_station_core(_short_config("l1_knode_mpc_int", duration_s=3.0),
+                                     deadline=False)  # fmt: skip
+        hook = (lambda inp, rec, s=station: s.prepare()) if prepared else None
+        flight = fly_in_process(
+            station, load_emulator_config("default"), on_step=hook,
+            drop_pose=lambda t: 2.0 <= t < 2.06,
+        )  # fmt: skip
+        setpoints[prepared] = [r.setpoint_mps2 for r in flight.records]
+        assert any(r.phase == "hold" for r in flight.records)
+    assert len(setpoints[True]) == len(setpoints[False])
+    for a, b in zip(setpoints[True], setpoints[False], strict=True):
+        assert (a is None and b is None) or np.array_equal(a, b)
+
+
 def test_mission_table_agrees_with_direct_evaluation():
     from groundstation.station.mission import MissionTable
 

@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["dopri5_step", "dopri5_step_floats", "rk4_step"]
+__all__ = ["DP5_NODES", "LinearDopri5", "dopri5_step", "dopri5_step_floats", "rk4_step"]
 
 # Dormand & Prince (1980) tableau; the 5th-order weights B equal the last row of A (FSAL).
 _C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0)
@@ -32,6 +32,9 @@ _A = (
 _B = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
 
 Derivative = Callable[[float, np.ndarray], np.ndarray]
+
+DP5_NODES = _C
+"""Stage times of one Dormand–Prince step, as fractions of the step."""
 
 
 def dopri5_step(f: Derivative, t: float, y: np.ndarray, h: float) -> np.ndarray:
@@ -48,6 +51,50 @@ def dopri5_step(f: Derivative, t: float, y: np.ndarray, h: float) -> np.ndarray:
         if b != 0.0:
             out = out + (h * b) * ki
     return out
+
+
+class LinearDopri5:
+    """:func:`dopri5_step` for ``y' = r(t) + a ⊙ y`` with a constant diagonal ``a``, in closed form.
+
+    Every stage of the step is affine in ``y_0`` and in the forcing values ``r_i`` at the
+    stage times ``t + c_i h``, so the step is ``y_1 = φ ⊙ y_0 + Σ_i w_i ⊙ r_i``, with ``φ``
+    and ``w_i`` computed once from the tableau, ``a`` and ``h``. With ``k_i = α_i y_0 +
+    Σ_j β_ij r_j``: ``α_i = a (1 + h Σ_j a_ij α_j)``, ``β_i = e_i + a h Σ_j a_ij β_j``,
+    ``φ = 1 + h Σ_i b_i α_i``, ``w_j = h Σ_i b_i β_ij``. The same polynomial in ``a h`` as
+    the stage-by-stage step, evaluated in another order (agreement to rounding is tested);
+    about ten times cheaper than six right-hand-side calls, for the L1 predictor on the
+    ground station's latency path.
+    """
+
+    def __init__(self, a_diag: np.ndarray, h: float) -> None:
+        a = np.asarray(a_diag, dtype=float)
+        n_st = len(_C)
+        alpha = np.zeros((n_st, a.size))
+        beta = np.zeros((n_st, n_st, a.size))  # beta[i, j]: weight of r_j in k_i
+        for i, row in enumerate(_A):
+            acc_a = np.ones(a.size)
+            acc_b = np.zeros((n_st, a.size))
+            for j, aij in enumerate(row):
+                acc_a = acc_a + h * aij * alpha[j]
+                acc_b = acc_b + h * aij * beta[j]
+            alpha[i] = a * acc_a
+            beta[i] = a * acc_b
+            beta[i, i] += 1.0
+        b = np.asarray(_B)
+        self.phi = 1.0 + h * np.einsum("i,id->d", b, alpha)
+        """Weight of ``y_0`` (per component)."""
+        self.weights = h * np.einsum("i,ijd->jd", b, beta)
+        """``w_j`` (stages, components): weight of the forcing at stage time ``c_j h``."""
+        self.forcing_sum = self.weights.sum(axis=0)
+        """``Σ_j w_j``: the weight of a forcing constant over the step."""
+
+    def step(self, y0: np.ndarray, forcing: np.ndarray) -> np.ndarray:
+        """``y_1`` from ``y_0`` and the forcing at the stage times, ``(stages, components)``."""
+        return self.phi * y0 + np.einsum("jd,jd->d", self.weights, forcing)
+
+    def step_constant(self, y0: np.ndarray, forcing: np.ndarray) -> np.ndarray:
+        """``y_1`` for a forcing constant over the step (components)."""
+        return self.phi * y0 + self.forcing_sum * forcing
 
 
 FloatDerivative = Callable[[float, list[float]], Sequence[float]]

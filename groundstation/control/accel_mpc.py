@@ -231,7 +231,7 @@ class AccelMpc(_DiagnosticsMixin):
             theta = None if theta is None else np.asarray(theta, dtype=float)
             if theta is None or theta.shape != (n_theta,):
                 raise ValueError(f"this KNODE MPC needs theta ({n_theta},)")
-            if not np.all(np.isfinite(theta)):
+            if not np.isfinite(theta).all():
                 raise ValueError("theta contains NaN or inf")
             parts.append(theta)
         if sigma_hat is None:
@@ -239,7 +239,7 @@ class AccelMpc(_DiagnosticsMixin):
         elif not self.with_l1:
             raise ValueError("sigma_hat was given but the MPC was built with with_l1=False")
         sigma_hat = np.asarray(sigma_hat, dtype=float)
-        if sigma_hat.shape != (3,) or not np.all(np.isfinite(sigma_hat)):
+        if sigma_hat.shape != (3,) or not np.isfinite(sigma_hat).all():
             raise ValueError(f"sigma_hat must be 3 finite numbers (m/s², world), got {sigma_hat}")
         parts.append(sigma_hat)
         return np.concatenate(parts)

@@ -39,7 +39,7 @@ class Plan:
     """Predicted states, (N+1, nx)."""
 
     def is_finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.u_traj)) and np.all(np.isfinite(self.x_traj)))
+        return bool(np.isfinite(self.u_traj).all() and np.isfinite(self.x_traj).all())
 
 
 @dataclass
@@ -71,21 +71,23 @@ def shift_plan(plan: Plan, shift_s: float, dt_s: float) -> Plan:
     """
     if shift_s < 0 or not math.isfinite(shift_s):
         raise ValueError(f"shift must be a finite non-negative time, got {shift_s} s")
-    n = plan.u_traj.shape[0]
     s = shift_s / dt_s
+    whole = math.floor(s)
+    frac = s - whole
     return Plan(
-        u_traj=_interp_rows(plan.u_traj, np.arange(n) + s),
-        x_traj=_interp_rows(plan.x_traj, np.arange(n + 1) + s),
+        u_traj=_shift_rows(plan.u_traj, whole, frac),
+        x_traj=_shift_rows(plan.x_traj, whole, frac),
     )
 
 
-def _interp_rows(rows: np.ndarray, at: np.ndarray) -> np.ndarray:
+def _shift_rows(rows: np.ndarray, whole: int, frac: float) -> np.ndarray:
+    """Row ``i`` of the result is row ``i + whole + frac`` of ``rows``, linearly
+    interpolated; rows past the last are the last (``a + frac (b − a)`` gives it exactly)."""
     last = rows.shape[0] - 1
-    at = np.clip(at, 0.0, last)
-    i0 = np.minimum(np.floor(at).astype(int), max(last - 1, 0))
-    frac = (at - i0)[:, None]
-    i1 = np.minimum(i0 + 1, last)
-    return (1.0 - frac) * rows[i0] + frac * rows[i1]
+    i0 = np.minimum(np.arange(rows.shape[0]) + whole, last)
+    a = rows[i0]
+    b = rows[np.minimum(i0 + 1, last)]
+    return a + frac * (b - a)
 
 
 @dataclass(frozen=True)

@@ -66,7 +66,7 @@ from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
 from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.physics.integrators import Derivative, dopri5_step
+from firmware_sim.physics.integrators import DP5_NODES, Derivative, LinearDopri5, dopri5_step
 from firmware_sim.rotation import quat_to_rotmat
 from firmware_sim.state import INPUT_DIM, OMEGA, QUAT, STATE_DIM, VEL
 from groundstation.models.nominal import NUMPY, NominalParams, quadrotor_xdot
@@ -199,7 +199,7 @@ def project_box(sigma: Array, bound: Array | None) -> Array:
 
 
 # Stage times of the Dormand–Prince step, as fractions of the step (firmware_sim integrators).
-_DP5_NODES = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0])
+_DP5_NODES = np.array(DP5_NODES)
 
 
 def _rotate(q_wxyz: Array, v: Array) -> Array:
@@ -239,7 +239,7 @@ def _finite_vector(name: str, value: ArrayLike, size: int) -> Array:
     v = np.asarray(value, dtype=float)
     if v.shape != (size,):
         raise L1InputError(f"L1: {name} must have shape ({size},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
+    if not np.isfinite(v).all():
         raise L1InputError(
             f"L1: {name} has non-finite entries at {np.flatnonzero(~np.isfinite(v))}"
         )
@@ -416,7 +416,7 @@ class L1Adaptive:
             return self.initial_state(x)
         rhs = _FULL_PREDICTORS[self.config.predictor_inputs](self, state, x, u)
         z_hat = dopri5_step(rhs, 0.0, np.asarray(state.z_hat), self.sample_time_s)
-        if not np.all(np.isfinite(z_hat)):
+        if not np.isfinite(z_hat).all():
             raise L1InputError("L1: the state predictor diverged (non-finite ẑ)")
         sigma = self._G_inv(x) @ (self._gain * (x[Z_ROWS] - z_hat))  # eq. (9)
         sigma = project_box(sigma, self._bound)
@@ -557,6 +557,7 @@ class L1Translational:
         T = self.sample_time_s
         self._a = np.asarray(config.a_diag, dtype=float)
         self._gain = adaptation_gain(self._a, T)
+        self._dp5 = LinearDopri5(self._a, T)
         self._decay = (
             None if config.cutoff_radps is None else np.exp(-np.asarray(config.cutoff_radps) * T)
         )
@@ -608,40 +609,25 @@ class L1Translational:
         if not state.initialized:
             return self.initial_state(v if x6 is None else x6)
         x_now = self._held_x(v, x6)
-        v_prev, a, T = state.v_prev, self._a, self.sample_time_s
+        v_prev, a = state.v_prev, self._a
         forcing = a_in + state.sigma_hat
+        # v̂̇ = r(t) + A v̂ with r everything but A v̂: linear in v̂ with a diagonal A, so the
+        # Dormand–Prince step is taken in closed form from r at its stage times.
+        z0 = np.asarray(state.z_hat)
         if self.config.predictor_inputs == "hold":
             if self.residual_z is not None:
                 forcing = forcing + self._residual(state.x_prev, a_in)
-
-            def rhs(_t: float, z_hat: Array) -> Array:
-                return forcing + a * (z_hat - v_prev)
-
+            z_hat = self._dp5.step_constant(z0, forcing - a * v_prev)
         else:  # "interpolate": v (and [p, v] for the residual) along the line k−1 → k
-            dv = v - v_prev
-            x_prev = state.x_prev
-            dx = None if x_now is None else x_now - x_prev
-
-            def measured_terms(s: Array) -> Array:
-                """Everything but ``A v̂`` at step fractions ``s`` (n,)."""
-                f = forcing - a * (v_prev + s[:, None] * dv)
-                if dx is not None:
-                    xs = x_prev + s[:, None] * dx
-                    f = f + _residual_rows(
-                        self.residual_z, self.residual_batched, xs, a_in, TRANSLATIONAL_DIM
-                    )
-                return f
-
-            table = dict(zip((_DP5_NODES * T).tolist(), measured_terms(_DP5_NODES), strict=True))
-
-            def rhs(t: float, z_hat: Array) -> Array:
-                row = table.get(t)
-                if row is None:  # off the Dormand–Prince nodes
-                    row = measured_terms(np.array([t / T]))[0]
-                return row + a * z_hat
-
-        z_hat = dopri5_step(rhs, 0.0, np.asarray(state.z_hat), self.sample_time_s)
-        if not np.all(np.isfinite(z_hat)):
+            s = _DP5_NODES[:, None]
+            r = forcing - a * (v_prev + s * (v - v_prev))
+            if x_now is not None:
+                xs = state.x_prev + s * (x_now - state.x_prev)
+                r = r + _residual_rows(
+                    self.residual_z, self.residual_batched, xs, a_in, TRANSLATIONAL_DIM
+                )
+            z_hat = self._dp5.step(z0, r)
+        if not np.isfinite(z_hat).all():
             raise L1InputError("L1: the state predictor diverged (non-finite v̂)")
         sigma = project_box(self._gain * (v - z_hat), self._bound)  # eq. (9), G = I
         u_l1 = lowpass_step(np.asarray(state.u_l1), sigma, self._decay)

@@ -276,7 +276,7 @@ def align_quaternions(q_ref_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
     """
     out = np.array(q_ref_wxyz, dtype=float, copy=True)
     prev = np.asarray(q_wxyz, dtype=float)
-    if not np.all(np.isfinite(prev)):
+    if not np.isfinite(prev).all():
         prev = out[0]
     for k in range(out.shape[0]):
         if float(out[k] @ prev) < 0.0:
@@ -493,12 +493,12 @@ class MpcCore:
             elapsed_s = self.config.period_s
         if not (math.isfinite(elapsed_s) and elapsed_s >= 0):
             raise ValueError(f"elapsed_s must be finite and non-negative, got {elapsed_s}")
-        if np.all(np.isfinite(x0)):
+        if np.isfinite(x0).all():
             self._last_x0 = x0
         result: list[BackendResult] = []
 
         def attempt(deadline: float) -> tuple[Plan, bool, str]:
-            if not np.all(np.isfinite(x0)):
+            if not np.isfinite(x0).all():
                 raise FloatingPointError("non-finite value in the measured state x0")
             guess = self._initial_guess(x0, x_ref, u_ref, elapsed_s)
             r = self.backend.solve(
@@ -536,7 +536,7 @@ def _as_matrix(a: np.ndarray, shape: tuple[int, int], name: str) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     if a.shape != shape:
         raise ValueError(f"{name} has shape {a.shape}, the MPC needs {shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or inf")
     return a
 
@@ -639,7 +639,7 @@ class FullStateMpc(_DiagnosticsMixin):
             theta = np.asarray(theta, dtype=float)
             if theta.shape != (n_theta,):
                 raise ValueError(f"theta has shape {theta.shape}, layout needs ({n_theta},)")
-            if not np.all(np.isfinite(theta)):
+            if not np.isfinite(theta).all():
                 raise ValueError("theta contains NaN or inf")
             parts.append(theta)
         if d_hat is None:
@@ -647,7 +647,7 @@ class FullStateMpc(_DiagnosticsMixin):
         elif not self.with_l1:
             raise ValueError("d_hat was given but the MPC was built with with_l1=False")
         d_hat = np.asarray(d_hat, dtype=float)
-        if d_hat.shape != (6,) or not np.all(np.isfinite(d_hat)):
+        if d_hat.shape != (6,) or not np.isfinite(d_hat).all():
             raise ValueError(f"d_hat must be 6 finite numbers [f_sigma; m_sigma], got {d_hat}")
         parts.append(d_hat)
         return np.concatenate(parts)

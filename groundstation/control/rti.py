@@ -511,7 +511,7 @@ class _CondensedQp:
     def _kkt_ok(self, tol: float = 1e-6) -> tuple[bool, str]:
         """Stationarity ``H z + g + Aᵀλ_a + λ_x = 0`` and feasibility, relative to the data."""
         z = self.z
-        if not np.all(np.isfinite(z)):
+        if not np.isfinite(z).all():
             return False, "non-finite QP solution"
         Hz = self.H @ z
         grad = Hz + self.g + self.lam_x

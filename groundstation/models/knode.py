@@ -305,7 +305,7 @@ class KnodeModel:
             raise ValueError(
                 f"θ has shape {theta.shape}, layout {self.layout} needs ({self.layout.n_params},)"
             )
-        if not np.all(np.isfinite(theta)):
+        if not np.isfinite(theta).all():
             raise ValueError("θ contains NaN or inf")
         theta.setflags(write=False)
         object.__setattr__(self, "theta", theta)

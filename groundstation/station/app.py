@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import socket
 import subprocess
@@ -44,10 +45,12 @@ def start_emulator(
     log_path: Path | None = None,
     signing_key_file: str | Path | None = None,
     run_log_dir: str | Path | None = None,
+    cpus: set[int] | None = None,
 ) -> subprocess.Popen:
     """``firmware-sim`` as a child process on the given loopback ports.
 
     ``run_log_dir``: where the emulator writes its ``<run-id>/`` (None: no run log).
+    ``cpus``: the CPUs the emulator may run on (Linux ``sched_setaffinity``; None: any).
 
     ``signing_key_file``: turn MAVLink 2 signing on with this key (``--signing-key``).
     """
@@ -73,7 +76,8 @@ def start_emulator(
     cmd += ["--log-dir", str(run_log_dir) if run_log_dir is not None else ""]
     cmd += extra or []
     stderr = open(log_path, "wb") if log_path is not None else subprocess.DEVNULL
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr)
+    pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, preexec_fn=pin)
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:

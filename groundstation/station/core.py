@@ -133,6 +133,8 @@ class StationCore:
         self._last_setpoint = np.zeros(3)
         self._landing_requested = False
         self._hold_since_s = 0.0
+        self._next_reference: tuple[float, tuple] | None = None
+        self._pending: tuple | None = None  # decided, not yet finished (decide/finish)
         self.steps = 0
 
     # ---- helpers
@@ -143,8 +145,20 @@ class StationCore:
         if self._hold_at is not None:
             p = np.tile(self._hold_at, (n + 1, 1))
             return p, np.zeros((n + 1, 3)), np.zeros((n, 3))
+        prepared, self._next_reference = self._next_reference, None
+        if prepared is not None and prepared[0] == t0:
+            return prepared[1]
         p, v, a = self._table.sample(taus)
         return p, v, a[:n]
+
+    def prepare(self) -> None:
+        """Compute what the next step needs but does not depend on its inputs (the reference
+        horizon at the current mission time), so the step finds it ready. The realtime runner
+        calls this after sending a setpoint, in the time it would spend waiting for the next
+        pose; the next step computes exactly the same numbers with or without it."""
+        if self.mission is not None and self._hold_at is None and not self.finished:
+            self._next_reference = None
+            self._next_reference = (self.mission_t_s, self._reference(self.mission_t_s))
 
     def _accel_for_estimator(self, inp: StationInputs, q_wxyz: np.ndarray) -> np.ndarray:
         e = self.config.estimator
@@ -155,6 +169,17 @@ class StationCore:
     # ---- the step
 
     def step(self, inp: StationInputs) -> StepRecord:
+        """One control step: :meth:`decide`, then :meth:`finish`."""
+        self.decide(inp)
+        return self.finish()
+
+    def decide(self, inp: StationInputs) -> np.ndarray | None:
+        """The time-critical half of a step: state estimate, mode logic, controller. Returns
+        the setpoint to send now (None: send nothing); :meth:`finish` then builds the step's
+        record. The realtime runner sends in between, so the bookkeeping is off the
+        latency path; the numbers are those of :meth:`step`."""
+        if self._pending is not None:
+            raise RuntimeError("decide() twice without finish()")
         t = inp.t_s
         elapsed = self.config.period_s if self._last_t_s is None else t - self._last_t_s
         self._last_t_s = t
@@ -204,6 +229,19 @@ class StationCore:
             setpoint = np.zeros(3)  # level at hover thrust: the firmware's own hover
         if setpoint is not None:
             self._last_setpoint = setpoint
+        self._pending = (t, setpoint, action, p, q, p_ref, v_ref, a_ref, cmd)
+        return setpoint
+
+    @property
+    def pending_action(self) -> str | None:
+        """The decided step's action (``"land"``: send a land command now), before finish()."""
+        return None if self._pending is None else self._pending[2]
+
+    def finish(self) -> StepRecord:
+        """The record of the step :meth:`decide` just took (and the mission clock moves on)."""
+        if self._pending is None:
+            raise RuntimeError("finish() without decide()")
+        (t, setpoint, action, p, q, p_ref, v_ref, a_ref, cmd), self._pending = self._pending, None
         record = StepRecord(
             t_s=t,
             phase=self.phase,

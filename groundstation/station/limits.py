@@ -38,7 +38,7 @@ def limit_acceleration(
 ) -> np.ndarray:
     """The acceleration setpoint within the magnitude and tilt limits (module docstring)."""
     a = np.array(accel_mps2, dtype=float).reshape(3)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"acceleration setpoint is not finite: {a}")
     a[2] = max(a[2], min_vertical_mps2 - gravity_mps2)
     horizontal_max = math.tan(tilt_max_rad) * (a[2] + gravity_mps2)

@@ -50,7 +50,7 @@ class Mission:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"Mission.{name} must be finite and ≥ 0, got {value}")
-        if not np.all(np.isfinite(self.start_m)):
+        if not np.isfinite(self.start_m).all():
             raise ValueError(f"Mission.start_m must be finite, got {self.start_m}")
 
     @property

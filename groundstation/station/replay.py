@@ -108,7 +108,7 @@ def replay_run(
             if (a is None) != (b is None):
                 result.divergences.append(Divergence(k, inp.t_s, a, b, math.inf))
             elif a is not None:
-                diff = float(np.max(np.abs(a - b))) if np.all(np.isfinite(b)) else math.inf
+                diff = float(np.max(np.abs(a - b))) if np.isfinite(b).all() else math.inf
                 if not diff <= tolerance:
                     result.divergences.append(Divergence(k, inp.t_s, a, b, diff))
     finally:

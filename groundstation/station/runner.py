@@ -57,7 +57,7 @@ class StepTiming:
     latency_s: float
     """Pose arrival → setpoint sent, wall clock, s (nan when no pose came this step)."""
     step_wall_s: float
-    """Wall time of :meth:`StationCore.step`, s."""
+    """Wall time of :meth:`StationCore.decide` (the step up to its setpoint), s."""
     armed: bool = False
     """The vehicle's last HEARTBEAT said armed."""
     mode: str = ""
@@ -178,28 +178,31 @@ def fly_over_wire(
                 command = "land"
             inp = StationInputs(t_now, pose, arrival, imu, command)
             w0 = time.perf_counter()
-            rec = station.step(inp)
+            setpoint = station.decide(inp)  # the step's time-critical half
             step_wall = time.perf_counter() - w0
+            if setpoint is not None:
+                if not engaged:
+                    link.arm()
+                link.send_acceleration(setpoint, int(t_now * 1000))
+                if not engaged:
+                    link.set_offboard()
+                    engaged = True
+            elif lockstep and station.pending_action is None and not station.finished:
+                link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
+            latency = time.monotonic() - got.arrival_s if new else float("nan")
+            rec = station.finish()  # the record, after the setpoint is out
             if prev_phase is not None and rec.phase != prev_phase:
                 log.warning(
                     "t=%.2f s: %s -> %s (mocap age %.0f ms)",
                     t_now, prev_phase, rec.phase, 1e3 * rec.mocap_age_s,
                 )  # fmt: skip
             prev_phase = rec.phase
-            if rec.setpoint_mps2 is not None:
-                if not engaged:
-                    link.arm()
-                link.send_acceleration(rec.setpoint_mps2, int(t_now * 1000))
-                if not engaged:
-                    link.set_offboard()
-                    engaged = True
-            elif lockstep and rec.action is None and not station.finished:
-                link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
-            latency = time.monotonic() - got.arrival_s if new else float("nan")
             # Telemetry in and heartbeat out after the setpoint, off the latency path: the
             # next step uses the newest IMU sample received by now (lockstep waited for it).
             link.poll()
             link.send_heartbeat_if_due()
+            if not lockstep:
+                station.prepare()
             timing = StepTiming(
                 latency,
                 step_wall,
