@@ -20,6 +20,7 @@ Every packet sent or received can be handed to ``on_packet(raw: bytes)`` (the tl
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import time
@@ -90,6 +91,8 @@ class MavlinkClient:
         """Rejected input by reason."""
         self.received: Counter = Counter()
         self.sent: Counter = Counter()
+        self.last_sent_s = math.nan
+        """``time.monotonic()`` just after the last frame left the socket, s."""
         self.acks: dict[int, int] = {}
         """Last COMMAND_ACK result per command id."""
         self.heartbeat_arrival_s: float | None = None
@@ -158,6 +161,7 @@ class MavlinkClient:
         except OSError:
             self.counters["send_error"] += 1
             return
+        self.last_sent_s = time.monotonic()  # the frame has left (before it is logged)
         self.sent[msg.get_type()] += 1
         if self.on_packet is not None:
             self.on_packet(self._loggable(buf))

@@ -206,7 +206,8 @@ def open_station_log(
     extra: dict | None = None,
     run_id: str | None = None,
 ):
-    """Open a ``RunLog`` for a station run with everything replay needs in its manifest."""
+    """Open a ``RunLog`` for a station run with everything replay needs in its manifest
+    (realtime runs flush from the loop's own thread: ``background_flush=False``)."""
     from groundstation.logbook.run import RunLog
 
     model = config.model_path()
@@ -226,6 +227,10 @@ def open_station_log(
         },
         command_line=command_line,
         run_id=run_id,
+        # Realtime: no flusher thread. A flush (2-5 ms of Python) in another thread holds the
+        # GIL while a pose waits; the loop writes every period, so the flushes it does
+        # itself, after each setpoint, come on time.
+        background_flush=lockstep,
     ).open()
     if model.is_file():
         shutil.copyfile(model, runlog.dir / MODEL_FILE)

@@ -189,7 +189,14 @@ def fly_over_wire(
                     engaged = True
             elif lockstep and station.pending_action is None and not station.finished:
                 link.send_acceleration(np.zeros(3), int(t_now * 1000))  # keep the clock moving
-            latency = time.monotonic() - got.arrival_s if new else float("nan")
+            latency = float("nan")
+            if new:
+                # Arrival to the setpoint frame leaving the socket (its logging comes after);
+                # without a setpoint (or if the send failed), to now.
+                sent = link.last_sent_s
+                if setpoint is None or not sent >= got.arrival_s:
+                    sent = time.monotonic()
+                latency = sent - got.arrival_s
             rec = station.finish()  # the record, after the setpoint is out
             if prev_phase is not None and rec.phase != prev_phase:
                 log.warning(
