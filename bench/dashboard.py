@@ -14,7 +14,10 @@ Configurations, ``--duration`` seconds each, in this order:
    loop's priority: on a GPU-less machine its software WebGL takes most of a core;
 5. ``browser, nice 19``: the same with the browser at a lower priority, as an operator's
    machine would run a GUI beside a control loop;
-6. ``none (again)``: the baseline repeated, to show how much the shared machine drifted.
+6. ``none (again)``: the baseline repeated, to show how much the shared machine drifted;
+7. ``none, pinned`` and ``browser, other core``: this process on the last CPU, and then
+   Chromium on the others (``taskset``): as near as one machine comes to a browser on
+   another computer; compared with each other.
 
 Two latencies per step: ``compute`` (wake-up to step done: solve + frame + push) and
 ``tick`` (scheduled tick to step done: adds the sleep's overshoot and any wait for the
@@ -238,16 +241,23 @@ def run_with_ws_client(loop: Loop, duration_s: float) -> dict:
     return row
 
 
-def run_with_browser(loop: Loop, duration_s: float, nice: int) -> dict:
+def run_with_browser(
+    loop: Loop, duration_s: float, nice: int, browser_cpus: set[int] | None = None
+) -> dict:
     """The dashboard with headless Chromium showing it; ``nice`` > 0 runs the browser at a
-    lower priority than the loop, as an operator's machine would give the GUI."""
+    lower priority than the loop, as an operator's machine would give the GUI;
+    ``browser_cpus``: the browser runs on these CPUs only (``taskset``; this process keeps
+    the others), the nearest this machine comes to a browser on another computer."""
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory() as tmp, Dashboard(port=0) as dash, sync_playwright() as pw:
         executable = CHROMIUM
-        if nice:
-            executable = str(Path(tmp) / "chromium-niced")
-            Path(executable).write_text(f'#!/bin/sh\nexec nice -n {nice} {CHROMIUM} "$@"\n')
+        prefix = f"nice -n {nice} " if nice else ""
+        if browser_cpus:
+            prefix += f"taskset -c {','.join(map(str, sorted(browser_cpus)))} "
+        if prefix:
+            executable = str(Path(tmp) / "chromium-wrapped")
+            Path(executable).write_text(f'#!/bin/sh\nexec {prefix}{CHROMIUM} "$@"\n')
             os.chmod(executable, 0o755)
         dash.set_reference_path(loop.reference_path())
         dash.set_controllers(["mpc"])
@@ -304,14 +314,28 @@ def main() -> None:
         print(f"dashboard + headless Chromium (nice {nice}): {args.duration:.0f} s …", flush=True)
         rows[name] = run_with_browser(loop, args.duration, nice)
 
+    # The loop on the last CPU, the browser on the others: a browser on another computer,
+    # as far as this machine can show it. Against a baseline pinned the same way.
+    all_cpus = sorted(os.sched_getaffinity(0))
+    if len(all_cpus) >= 2:
+        loop_cpu, others = {all_cpus[-1]}, set(all_cpus[:-1])
+        try:
+            os.sched_setaffinity(0, loop_cpu)
+            print(f"none, pinned: {args.duration:.0f} s …", flush=True)
+            rows["none, pinned"] = run_loop(loop, None, args.duration)
+            print(f"headless Chromium on another core: {args.duration:.0f} s …", flush=True)
+            rows["browser, other core"] = run_with_browser(loop, args.duration, 0, others)
+        finally:
+            os.sched_setaffinity(0, set(all_cpus))
+
     print(f"none (again): {args.duration:.0f} s …", flush=True)
     rows["none (again)"] = run_loop(loop, None, args.duration)
 
-    base = rows["none"]["compute_median_ms"]
-    base_tick = rows["none"]["tick_median_ms"]
-    for row in rows.values():
-        row["compute_median_ratio"] = row["compute_median_ms"] / base
-        row["tick_median_ratio"] = row["tick_median_ms"] / base_tick
+    for name, row in rows.items():
+        # The pinned browser is compared with the pinned baseline, the rest with "none".
+        ref = rows["none, pinned"] if name == "browser, other core" else rows["none"]
+        row["compute_median_ratio"] = row["compute_median_ms"] / ref["compute_median_ms"]
+        row["tick_median_ratio"] = row["tick_median_ms"] / ref["tick_median_ms"]
 
     print()
     print(
@@ -326,7 +350,9 @@ def main() -> None:
             f"{r['overruns']:6d} {r['compute_median_ratio']:6.3f} {renders}"
         )
     print()
-    for name in ("dashboard", "ws client", "browser", "browser, nice 19"):
+    for name in ("dashboard", "ws client", "browser", "browser, nice 19", "browser, other core"):
+        if name not in rows:
+            continue
         r = rows[name]
         line = (
             f"{name}: median compute {100 * (r['compute_median_ratio'] - 1):+.1f} %, "

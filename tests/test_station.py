@@ -277,3 +277,15 @@ def test_the_demo_operator_resumes_blips_but_not_outages_or_operator_holds():
     assert core.phase == "track"
     step(command="hold")  # the operator's own hold is never resumed by it
     assert [step().phase for _ in range(5)] == ["hold"] * 5 and op.resumed == 1
+
+
+def test_decide_and_finish_must_alternate():
+    station = build_station_core(_short_config("mpc", duration_s=1.0), deadline=False)
+    q = np.array([1.0, 0, 0, 0])
+    with pytest.raises(RuntimeError, match="without decide"):
+        station.finish()
+    station.decide(StationInputs(0.0, PoseSample(0.0, np.zeros(3), q)))
+    with pytest.raises(RuntimeError, match="twice"):
+        station.decide(StationInputs(0.01, PoseSample(0.01, np.zeros(3), q)))
+    rec = station.finish()
+    assert rec.t_s == 0.0 and rec.setpoint_mps2 is not None
