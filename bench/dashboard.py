@@ -316,7 +316,7 @@ def main() -> None:
 
     # The loop on the last CPU, the browser on the others: a browser on another computer,
     # as far as this machine can show it. Against a baseline pinned the same way.
-    all_cpus = sorted(os.sched_getaffinity(0))
+    all_cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(all_cpus) >= 2:
         loop_cpu, others = {all_cpus[-1]}, set(all_cpus[:-1])
         try:

@@ -57,9 +57,12 @@ def run(
         zenoh_port=zport,
         mavlink_port=mport,
     )
-    cpus_before = os.sched_getaffinity(0)
+    cpus_before = None
     emulator_cpus = None
     if pin:
+        if not hasattr(os, "sched_setaffinity"):
+            raise SystemExit("--pin needs Linux (os.sched_setaffinity)")
+        cpus_before = os.sched_getaffinity(0)
         cpus = sorted(cpus_before)
         if len(cpus) < 2:
             raise SystemExit("--pin needs at least 2 CPUs")
@@ -102,7 +105,8 @@ def run(
             if dash is not None:
                 dash.stop()
             stop_process(proc)
-            os.sched_setaffinity(0, cpus_before)
+            if cpus_before is not None:
+                os.sched_setaffinity(0, cpus_before)
     lat = flight.latencies_s() * 1e3
     step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
     track = [r.command.solve_time_s for r in flight.records if r.command is not None]

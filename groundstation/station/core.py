@@ -157,7 +157,6 @@ class StationCore:
         calls this after sending a setpoint, in the time it would spend waiting for the next
         pose; the next step computes exactly the same numbers with or without it."""
         if self.mission is not None and self._hold_at is None and not self.finished:
-            self._next_reference = None
             self._next_reference = (self.mission_t_s, self._reference(self.mission_t_s))
 
     def _accel_for_estimator(self, inp: StationInputs, q_wxyz: np.ndarray) -> np.ndarray:
