@@ -162,6 +162,8 @@ def build_accel_ocp(config: AccelMpcConfig, layout: KnodeLayout | None = None) -
         constraint=ca.Function("h_accel", [a], [h], ["a"], ["h"]),
         h_lb=np.concatenate([np.full(len(d), -np.inf), [-np.inf]]),
         h_ub=np.concatenate([d, [a_max**2]]),
+        xdot=ca.Function("f_accel", [x, a, p], [xdot(x, a)], ["x", "a", "p"], ["xdot"]),
+        rk4_substeps=config.rk4_substeps,
     )
 
 

@@ -192,6 +192,11 @@ class OcpDefinition:
     """Optional stage constraint ``h(u[nu]) -> [nh]`` with ``h_lb ≤ h ≤ h_ub`` (SX)."""
     h_lb: np.ndarray | None = None
     h_ub: np.ndarray | None = None
+    xdot: ca.Function | None = None
+    """Optional ``f(x, u, p) -> ẋ`` (SX) of which ``dynamics`` is ``rk4_substeps`` RK4 steps;
+    given it, the RTI differentiates through the RK4 stages by the chain rule (smaller,
+    faster compiled stage code; see ``groundstation.control.rti.rk4_linearization``)."""
+    rk4_substeps: int = 1
 
     @cached_property
     def nx(self) -> int:
@@ -254,6 +259,7 @@ def build_full_state_ocp(
 
     x_next = rk4_discretize(xdot, x, u, config.dt_s, config.rk4_substeps)
     kind = "nominal" if layout is None else f"knode{layout.hidden}"
+    xdot_fn = ca.Function("f_full", [x, u, p], [xdot(x, u)], ["x", "u", "p"], ["xdot"])
     tau = np.asarray(config.moment_max_Nm)
     return OcpDefinition(
         name=f"full_{kind}",
@@ -265,6 +271,8 @@ def build_full_state_ocp(
         p_diag=np.asarray(config.p_diag, dtype=float),
         u_lb=np.concatenate([[config.thrust_min_N], -tau]),
         u_ub=np.concatenate([[config.thrust_max_N], tau]),
+        xdot=xdot_fn,
+        rk4_substeps=config.rk4_substeps,
     )
 
 

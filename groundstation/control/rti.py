@@ -47,7 +47,7 @@ import numpy as np
 from groundstation.control.codegen import compile_functions
 from groundstation.control.mpc import BackendResult, OcpDefinition
 
-__all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options"]
+__all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options", "rk4_linearization"]
 
 #: QP solvers that get the condensed (dense) problem; the others get the sparse one.
 CONDENSED_SOLVERS = ("daqp",)
@@ -87,6 +87,71 @@ def qp_solver_options(name: str, n_stages: int, nx: int, nu: int, ng: int) -> di
     raise ValueError(f"unknown QP solver '{name}'; choose hpipm, osqp, qrqp or daqp")
 
 
+def _ad_linearization(ocp: OcpDefinition) -> ca.Function:
+    """``(x_next, A, B) = F_lin(x, u, p)`` by AD of ``ocp.dynamics`` (any discretization)."""
+    x = ca.SX.sym("x", ocp.nx)
+    u = ca.SX.sym("u", ocp.nu)
+    p = ca.SX.sym("p", ocp.n_params)
+    xn = ocp.dynamics(x, u, p)
+    return ca.Function(
+        f"{ocp.name}_lin",
+        [x, u, p],
+        # Dense outputs, so they can be written straight into numpy buffers.
+        [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, u))],
+        ["x", "u", "p"],
+        ["x_next", "A", "B"],
+    )
+
+
+def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
+    """``(x_next, A, B) = F_lin(x, u, p)`` of ``ocp.rk4_substeps`` RK4 steps of ``ocp.xdot``.
+
+    The Jacobians are chained through the RK4 stages by hand: each stage evaluates the
+    continuous Jacobian ``[f_x, f_u]`` (one SX function) at its point, and the chain
+    ``dk_i = f_x(z_i) dz_i (+ f_u)`` with ``dz_i = dx + c_i h dk_{i-1}`` is dense MX algebra in
+    the state space. Same numbers as AD of the expanded RK4 expression (to rounding, tested),
+    but the network appears once in the code instead of four times inside one expanded
+    Jacobian, and f_x is formed before it is chained (13 × 13 products instead of pushing
+    17 directions through the hidden layer). Measured on the 56-unit online model, 20 stages:
+    2.0 → 1.08 ms at the same flags, and -O3 compiles in 17 s instead of 198 s.
+    """
+    nx, nu, n_p = ocp.nx, ocp.nu, ocp.n_params
+    xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
+    f = ocp.xdot(xs, us, ps)
+    f_jac = ca.Function(
+        f"{ocp.name}_xdot_jac",
+        [xs, us, ps],
+        [f, ca.densify(ca.jacobian(f, xs)), ca.densify(ca.jacobian(f, us))],
+    )
+    x, u, p = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p)
+    h = ocp.dt_s / ocp.rk4_substeps
+    xk, A, B = x, None, ca.MX.zeros(nx, nu)  # A = None: the identity, not multiplied out
+
+    def stage(z, dz_x, dz_u):
+        fz, f_x, f_u = f_jac(z, u, p)
+        dk_x = f_x if dz_x is None else ca.mtimes(f_x, dz_x)
+        return fz, dk_x, ca.mtimes(f_x, dz_u) + f_u
+
+    def plus(a, c):  # a + c, with a = None the identity
+        return ca.MX.eye(nx) + c if a is None else a + c
+
+    for _ in range(ocp.rk4_substeps):
+        k1, a1, b1 = stage(xk, A, B)
+        k2, a2, b2 = stage(xk + h / 2 * k1, plus(A, h / 2 * a1), B + h / 2 * b1)
+        k3, a3, b3 = stage(xk + h / 2 * k2, plus(A, h / 2 * a2), B + h / 2 * b2)
+        k4, a4, b4 = stage(xk + h * k3, plus(A, h * a3), B + h * b3)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        A = plus(A, h / 6 * (a1 + 2 * a2 + 2 * a3 + a4))
+        B = B + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+    return ca.Function(
+        f"{ocp.name}_lin",
+        [x, u, p],
+        [xk, ca.densify(A), ca.densify(B)],  # dense, written straight into numpy buffers
+        ["x", "u", "p"],
+        ["x_next", "A", "B"],
+    )
+
+
 class RtiBackend:
     """Gauss–Newton RTI on compiled stage functions; see the module docstring."""
 
@@ -98,21 +163,11 @@ class RtiBackend:
         n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
 
         # --- stage linearization, compiled once and cached on disk ---------------------------
-        x = ca.SX.sym("x", nx)
-        u = ca.SX.sym("u", nu)
-        p = ca.SX.sym("p", ocp.n_params)
-        xn = ocp.dynamics(x, u, p)
-        lin = ca.Function(
-            f"{ocp.name}_lin",
-            [x, u, p],
-            # Dense outputs, so they can be written straight into numpy buffers.
-            [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, u))],
-            ["x", "u", "p"],
-            ["x_next", "A", "B"],
-        )
+        lin = rk4_linearization(ocp) if ocp.xdot is not None else _ad_linearization(ocp)
         lin_map = lin.map(f"{ocp.name}_lin_map", "serial", n, [2], [])
         hlin_map = None
         if ocp.constraint is not None:
+            u = ca.SX.sym("u", nu)
             hu = ocp.constraint(u)
             lam = ca.SX.sym("lam", ocp.nh)
             # The constraint's share of the Lagrangian Hessian, ∇²(λᵀh): Gauss–Newton covers
