@@ -49,6 +49,15 @@ from groundstation.control.mpc import BackendResult, OcpDefinition
 
 __all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options", "rk4_linearization"]
 
+#: Models whose one-interval map has at least this many CasADi instructions get their stage
+#: Jacobians by the chain rule through RK4 (:func:`rk4_linearization`), smaller ones by AD of
+#: the expanded map. ``python bench/stage_jacobians.py`` (20 stages, -O3 -march=native unless
+#: noted): nominal (417 instructions) AD 0.007 ms against 0.063 ms by the chain rule, whose
+#: dense 13 × 13 products do not exploit the sparse nominal Jacobian; KNODE-32 (9544) chain
+#: rule 0.36 ms against AD's 0.48 ms at -O1 (AD at -O3 compiles for minutes); 56 units
+#: (16144) 0.65 against 1.5 ms.
+CHAIN_RULE_MIN_INSTRUCTIONS = 5000
+
 #: QP solvers that get the condensed (dense) problem; the others get the sparse one.
 CONDENSED_SOLVERS = ("daqp",)
 
@@ -112,8 +121,9 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
     the state space. Same numbers as AD of the expanded RK4 expression (to rounding, tested),
     but the network appears once in the code instead of four times inside one expanded
     Jacobian, and f_x is formed before it is chained (13 × 13 products instead of pushing
-    17 directions through the hidden layer). Measured on the 56-unit online model, 20 stages:
-    2.0 → 1.08 ms at the same flags, and -O3 compiles in 17 s instead of 198 s.
+    17 directions through the hidden layer). Pays for large networks only; see
+    :data:`CHAIN_RULE_MIN_INSTRUCTIONS`. Measured on the 56-unit online model, 20 stages:
+    1.5 → 0.93 ms at the same flags (-O1 + SLP), and -O3 compiles in 17 s instead of 198 s.
     """
     nx, nu, n_p = ocp.nx, ocp.nu, ocp.n_params
     xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
@@ -121,7 +131,7 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
     f_jac = ca.Function(
         f"{ocp.name}_xdot_jac",
         [xs, us, ps],
-        [f, ca.densify(ca.jacobian(f, xs)), ca.densify(ca.jacobian(f, us))],
+        [f, ca.jacobian(f, xs), ca.jacobian(f, us)],  # kept sparse: fewer products
     )
     x, u, p = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p)
     h = ocp.dt_s / ocp.rk4_substeps
@@ -163,7 +173,8 @@ class RtiBackend:
         n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
 
         # --- stage linearization, compiled once and cached on disk ---------------------------
-        lin = rk4_linearization(ocp) if ocp.xdot is not None else _ad_linearization(ocp)
+        big = ocp.dynamics.n_instructions() >= CHAIN_RULE_MIN_INSTRUCTIONS
+        lin = rk4_linearization(ocp) if ocp.xdot is not None and big else _ad_linearization(ocp)
         lin_map = lin.map(f"{ocp.name}_lin_map", "serial", n, [2], [])
         hlin_map = None
         if ocp.constraint is not None:
