@@ -27,6 +27,8 @@ def run(
     scenario: str = "case2",
     trajectory: str = "circle_3m_1mps",
     backends: tuple[str, ...] = ("ipopt", "rti"),
+    models: tuple[str, ...] = tuple(MODELS),
+    knode_path: str | None = None,
 ) -> list[dict]:
     from firmware_sim.params import load_vehicle
     from firmware_sim.scenario import load_scenario
@@ -35,9 +37,11 @@ def run(
     from groundstation.experiments.knode_sim import load_sim_knode
     from groundstation.reference import load_trajectory
 
-    knode = load_sim_knode()
+    knode = load_sim_knode(knode_path)
     rows = []
     for model, controller in MODELS.items():
+        if model not in models:
+            continue
         for backend in backends:
             ctrl = build_controller(controller, knode, mpc=BACKENDS[backend])
             t0 = time.perf_counter()
@@ -52,6 +56,7 @@ def run(
             st = 1e3 * r.solve_time_s
             rows.append(
                 {
+                    "knode": knode_path or "shipped",
                     "model": model,
                     "backend": backend,
                     "controller": controller,

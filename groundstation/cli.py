@@ -137,6 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
     solver.add_argument("--json", default=None)
     solver.add_argument("--duration", type=_positive_float, default=15.0)
     solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
+    solver.add_argument(
+        "--models", default="nominal,knode32,knode32+l1", help="comma-separated subset"
+    )
+    solver.add_argument("--knode", default=None, help="KNODE-32 model file (default: shipped)")
     solver.set_defaults(func=_cmd_bench_solver)
     station = bench_sub.add_parser(
         "station", help="mocap -> setpoint latency of the live loop against a realtime emulator"
@@ -327,15 +331,22 @@ def _cmd_bench_plant(args: argparse.Namespace) -> int:
 
 def _cmd_bench_solver(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from bench.solver import BACKENDS, run
+    from bench.solver import BACKENDS, MODELS, run
 
-    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
-    unknown = [b for b in backends if b not in BACKENDS]
-    if unknown or not backends:
-        raise ConfigError(
-            f"--backends: unknown back-end(s) {unknown}; choose from {list(BACKENDS)}"
-        )
-    rows = run(args.json, duration_s=args.duration, backends=backends)
+    def choice(flag: str, text: str, allowed) -> tuple[str, ...]:
+        picked = tuple(v.strip() for v in text.split(",") if v.strip())
+        unknown = [v for v in picked if v not in allowed]
+        if unknown or not picked:
+            raise ConfigError(f"{flag}: unknown value(s) {unknown}; choose from {list(allowed)}")
+        return picked
+
+    backends = choice("--backends", args.backends, BACKENDS)
+    models = choice("--models", args.models, MODELS)
+    if args.knode is not None and not Path(args.knode).is_file():
+        raise ConfigError(f"--knode: no such file: {args.knode}")
+    rows = run(
+        args.json, duration_s=args.duration, backends=backends, models=models, knode_path=args.knode
+    )
     print(f"{'model':<12} {'backend':<7} {'median':>8} {'p99':>8} {'max':>8} {'RMSE':>7} {'fb':>4}")
     for r in rows:
         print(

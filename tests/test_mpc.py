@@ -248,3 +248,18 @@ def test_config_is_frozen():
     cfg = small_config()
     with pytest.raises((dataclasses.FrozenInstanceError, TypeError, ValueError)):
         cfg.horizon_steps = 3
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--models", "knode64"], "--models: unknown value(s) ['knode64']"),
+        (["--backends", "acados"], "--backends: unknown value(s) ['acados']"),
+        (["--knode", "no/such/model.json"], "--knode: no such file"),
+    ],
+)
+def test_bench_solver_rejects_bad_options_before_flying(argv, message, capsys):
+    from groundstation.cli import main
+
+    assert main(["bench", "solver", *argv]) == 2
+    assert message in capsys.readouterr().err
