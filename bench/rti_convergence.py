@@ -63,7 +63,7 @@ def variants(ctrl, params: np.ndarray) -> dict[str, np.ndarray]:
     from groundstation.models.knode_layout import pack_theta, unpack_theta
 
     layout = ctrl.mpc.layout
-    blocks = unpack_theta(layout, params[:-6].copy())  # views: copy, or params changes too
+    blocks = unpack_theta(layout, params[:-6])
     blocks["out_scale"][:] = 0.0
     off = np.concatenate([pack_theta(layout, blocks), params[-6:]])
     no_sigma = params.copy()

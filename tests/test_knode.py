@@ -200,11 +200,21 @@ def test_model_rejects_theta_or_kind_that_do_not_fit():
         KnodeModel(layout, np.zeros(layout.n_params), NOMINAL, {}, "accel")
 
 
+def test_unpacked_blocks_are_copies_and_round_trip():
+    layout = layout_for("full", 4)
+    theta = np.random.default_rng(0).normal(size=layout.n_params)
+    before = theta.copy()
+    blocks = unpack_theta(layout, theta)
+    np.testing.assert_array_equal(pack_theta(layout, blocks), theta)
+    for block in blocks.values():
+        block[...] = 0.0  # editing a block must leave θ alone
+    np.testing.assert_array_equal(theta, before)
+
+
 def test_hover_thrust_closed_form():
     """With d = const c on v̇_z, hover needs η = m (g − c) (eq. 1 + eq. 5)."""
     layout = layout_for("full", 4)
     blocks = unpack_theta(layout, np.zeros(layout.n_params))
-    blocks = {k: v.copy() for k, v in blocks.items()}
     blocks["in_std"][:] = 1.0
     blocks["out_scale"][:] = 1.0
     zero = KnodeModel(layout, pack_theta(layout, blocks), NOMINAL)

@@ -93,7 +93,8 @@ def unpack_theta(layout: KnodeLayout, theta: np.ndarray) -> dict[str, np.ndarray
     out, k = {}, 0
     for name, shape in layout.shapes.items():
         n = int(np.prod(shape))
-        out[name] = theta[k : k + n].reshape(shape, order="F")
+        # Copies: a caller editing a block (as tests and benches do) must not change θ.
+        out[name] = theta[k : k + n].reshape(shape, order="F").copy()
         k += n
     return out
 
