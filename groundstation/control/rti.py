@@ -22,7 +22,9 @@ step never starts a QP after its deadline.
 
 Speed: the stage function ``(x_next, A, B) = F_lin(x, u, p)`` is code-generated once,
 compiled with gcc and cached on disk (``groundstation.control.codegen``), and mapped over
-the horizon; θ and σ̂ are its inputs, so online learning and L1 never recompile.
+the horizon; θ and σ̂ are its inputs, so online learning and L1 never recompile. For models
+with a network its Jacobians are chained through the RK4 stages by hand
+(:func:`rk4_linearization`), for the others CasADi differentiates the expanded map.
 
 QP solvers (``qp_solver``), measured with ``bench/solver_fixed.py`` (full-state KNODE-32,
 N = 20, per step: daqp 1.6 ms, hpipm 2.3, osqp 3.0, qrqp 4.1):
