@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     solver.add_argument("--duration", type=_positive_float, default=15.0)
     solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
     solver.add_argument(
-        "--models", default="nominal,knode32,knode32+l1", help="comma-separated subset"
+        "--models", default=None, help="comma-separated: nominal,knode32,knode32+l1 (default all)"
     )
     solver.add_argument("--knode", default=None, help="KNODE-32 model file (default: shipped)")
     solver.set_defaults(func=_cmd_bench_solver)
@@ -341,7 +341,7 @@ def _cmd_bench_solver(args: argparse.Namespace) -> int:
         return picked
 
     backends = choice("--backends", args.backends, BACKENDS)
-    models = choice("--models", args.models, MODELS)
+    models = tuple(MODELS) if args.models is None else choice("--models", args.models, MODELS)
     if args.knode is not None and not Path(args.knode).is_file():
         raise ConfigError(f"--knode: no such file: {args.knode}")
     rows = run(

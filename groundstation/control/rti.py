@@ -56,8 +56,8 @@ __all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options", "rk4_lineariz
 #: the expanded map. ``python bench/stage_jacobians.py`` (20 stages, -O3 -march=native unless
 #: noted): nominal (417 instructions) AD 0.007 ms against 0.063 ms by the chain rule, whose
 #: dense 13 × 13 products do not exploit the sparse nominal Jacobian; KNODE-32 (9544) chain
-#: rule 0.36 ms against AD's 0.48 ms at -O1 (AD at -O3 compiles for minutes); 56 units
-#: (16144) 0.65 against 1.5 ms.
+#: rule 0.37 ms (7 s to compile) against AD's 0.40 ms (72 s); 56 units (16144) 0.66 ms (17 s)
+#: against AD's 1.54 ms at -O1 (AD at -O3 took 198 s to compile).
 CHAIN_RULE_MIN_INSTRUCTIONS = 5000
 
 #: QP solvers that get the condensed (dense) problem; the others get the sparse one.
