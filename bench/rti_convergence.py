@@ -1,15 +1,17 @@
-"""Does Gauss–Newton SQP converge on the MPC problems of an L1-KNODE-MPC-Int flight?
+"""Does the RTI (Gauss–Newton or SQP) converge on the MPC problems of an Int flight?
 
-    python bench/rti_convergence.py [--duration 6] [--every 25] [--knode PATH] [--json FILE]
+    python bench/rti_convergence.py [--duration 6] [--every 25] [--knode PATH] [--mpc NAME]
+                                    [--json FILE]
 
 Flies a Case 2 circle (3 m, 1 m/s) with the IPOPT reference back-end, keeps every
 ``--every``-th MPC problem with IPOPT's optimum, and then, for each kept problem and for
 four variants of its parameters (the KNODE-32 network on or off, σ̂ as estimated or zero),
-re-solves it with IPOPT and runs full-step RTI iterations (one QP each, ``full_rti``)
-started at that optimum with the inputs perturbed by 1e-6 (relative). A locally convergent
-iteration returns to the optimum; the report is the largest input error after 5, 10 and
-20 iterations, scaled by each input's range. (IPOPT's optimum is always a fixed point: a
-KKT point of the same problem; the first check below confirms it to the QP's tolerance.)
+re-solves it with IPOPT and runs RTI steps (``--mpc``: ``full_rti``, one Gauss–Newton QP
+per step, or ``full_sqp``, two QPs with the Lagrangian Hessian) started at that optimum
+with the inputs perturbed by 1e-6 (relative). A locally convergent iteration returns to the
+optimum; the report is the largest input error after 5, 10 and 20 steps, scaled by each
+input's range. (IPOPT's optimum is always a fixed point: a KKT point of the same problem;
+the first check below confirms it to the QP's tolerance.)
 
 Takes about 3 min: the IPOPT flight is most of it.
 """
@@ -83,6 +85,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=6.0, help="IPOPT flight, s")
     ap.add_argument("--every", type=int, default=25, help="keep every n-th MPC problem")
     ap.add_argument("--knode", help="KNODE-32 model file (default: the shipped one)")
+    ap.add_argument("--mpc", default="full_rti", help="RTI config: full_rti or full_sqp")
     ap.add_argument("--json", help="write the rows here")
     args = ap.parse_args()
 
@@ -92,7 +95,7 @@ def main() -> int:
     ctrl, problems = capture(args.duration, args.every, args.knode)
     ocp = ctrl.mpc.ocp
     ipopt = IpoptBackend(ocp, load_mpc_config("full_ipopt"))
-    rti = RtiBackend(ocp, load_mpc_config("full_rti"))  # one QP per solve call
+    rti = RtiBackend(ocp, load_mpc_config(args.mpc))  # one step per solve call
     rng = np.random.default_rng(0)
     far = time.perf_counter() + 1e9
     rows = []
@@ -123,10 +126,10 @@ def main() -> int:
             )
             print(
                 f"problem {k:2d}  {name:<20} step at optimum {fixed:.0e}  perturbed 1e-6 ->"
-                f" {err[4]:.0e} (5 it), {err[9]:.0e} (10), {err[19]:.0e} (20)",
+                f" {err[4]:.0e} (5 steps), {err[9]:.0e} (10), {err[19]:.0e} (20)",
                 flush=True,
             )
-    print("\nlargest scaled input error after 20 iterations, median over problems:")
+    print("\nlargest scaled input error after 20 steps, median over problems:")
     for name in variants(ctrl, problems[0]["params"]):
         errs = [r["error_after_20"] for r in rows if r["variant"] == name]
         print(f"  {name:<20} {np.median(errs):.1e}  (max {max(errs):.1e})")

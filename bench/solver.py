@@ -1,8 +1,9 @@
 """``groundstation bench solver``: the same closed-loop flight per model and MPC back-end.
 
 A 15 s Case 2 circle (3 m, 1 m/s) for each model (nominal, KNODE-32, KNODE-32 + L1 Int) and
-each back-end (IPOPT reference, real-time iteration), all in one invocation so the ratios are
-side by side on the same machine state.
+each back-end (IPOPT reference; real-time iteration, Gauss–Newton with one QP per step; SQP
+with the exact Lagrangian Hessian and two QPs per step), all in one invocation so the ratios
+are side by side on the same machine state.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ MODELS = {
     "knode32": "knode_mpc",
     "knode32+l1": "l1_knode_mpc_int",
 }
-BACKENDS = {"ipopt": "full_ipopt", "rti": "full_rti"}
+BACKENDS = {"ipopt": "full_ipopt", "rti": "full_rti", "sqp": "full_sqp"}
 
 
 def run(
@@ -26,7 +27,7 @@ def run(
     duration_s: float = 15.0,
     scenario: str = "case2",
     trajectory: str = "circle_3m_1mps",
-    backends: tuple[str, ...] = ("ipopt", "rti"),
+    backends: tuple[str, ...] = tuple(BACKENDS),
     models: tuple[str, ...] = tuple(MODELS),
     knode_path: str | None = None,
 ) -> list[dict]:
@@ -54,6 +55,7 @@ def run(
             )
             wall = time.perf_counter() - t0
             st = 1e3 * r.solve_time_s
+            qp = getattr(getattr(ctrl.mpc._core, "backend", None), "qp", None)
             rows.append(
                 {
                     "knode": knode_path or "shipped",
@@ -67,6 +69,8 @@ def run(
                     "max_ms": float(st.max()),
                     "qp_iterations": getattr(ctrl.mpc, "last_qp_iterations", None),
                     "fallbacks": r.fallbacks,
+                    # steps whose Lagrangian Hessian was projected to keep the QP convex
+                    "hessian_projections": getattr(qp, "n_projected", None),
                     "rmse_m": r.metrics.rmse_m,
                     "diverged": r.diverged,
                     "flight_wall_s": wall,
@@ -75,10 +79,11 @@ def run(
             print(json.dumps(rows[-1]), flush=True)
     by = {(r["model"], r["backend"]): r for r in rows}
     for model in MODELS:
-        if (model, "ipopt") in by and (model, "rti") in by:
-            ipopt, rti = by[(model, "ipopt")], by[(model, "rti")]
-            rti["speedup_vs_ipopt_median"] = ipopt["median_ms"] / rti["median_ms"]
-            rti["rmse_ratio_vs_ipopt"] = rti["rmse_m"] / ipopt["rmse_m"]
+        for fast in ("rti", "sqp"):
+            if (model, "ipopt") in by and (model, fast) in by:
+                ipopt, row = by[(model, "ipopt")], by[(model, fast)]
+                row["speedup_vs_ipopt_median"] = ipopt["median_ms"] / row["median_ms"]
+                row["rmse_ratio_vs_ipopt"] = row["rmse_m"] / ipopt["rmse_m"]
     if json_path:
         with open(json_path, "w") as fh:
             json.dump(rows, fh, indent=2)

@@ -132,11 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--json", default=None)
     plant.set_defaults(func=_cmd_bench_plant)
     solver = bench_sub.add_parser(
-        "solver", help="closed-loop solve times per model and MPC back-end (IPOPT vs RTI)"
+        "solver", help="closed-loop solve times per model and MPC back-end (IPOPT, RTI, SQP)"
     )
     solver.add_argument("--json", default=None)
     solver.add_argument("--duration", type=_positive_float, default=15.0)
-    solver.add_argument("--backends", default="ipopt,rti", help="comma-separated: ipopt,rti")
+    solver.add_argument(
+        "--backends", default="ipopt,rti,sqp", help="comma-separated: ipopt,rti,sqp"
+    )
     solver.add_argument(
         "--models", default=None, help="comma-separated: nominal,knode32,knode32+l1 (default all)"
     )

@@ -273,3 +273,148 @@ def test_chain_rule_rk4_linearization_matches_ad_of_the_expanded_rk4(substeps):
             np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.max(np.abs(w)))
         # and the Jacobians are not trivially equal: they differ from the identity/zero
         assert np.max(np.abs(want[1] - np.eye(ocp.nx))) > 1e-3 and np.max(np.abs(want[2])) > 1e-3
+
+
+# --- SQP with the exact Lagrangian Hessian ------------------------------------------------------
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_chain_rule_lagrangian_hessian_matches_ad_of_the_expanded_rk4(substeps):
+    """lagrangian_hessian chains ∇²(λᵀF) through the RK4 stages by a backward sweep; it must
+    equal CasADi's AD Hessian of the expanded discrete map (full-state KNODE with σ̂, and the
+    acceleration model), and be far from the first-order term dt ∇²(λᵀf) alone."""
+    import dataclasses
+
+    import casadi as ca
+
+    from groundstation.control.accel_mpc import AccelMpcConfig, build_accel_ocp
+    from groundstation.control.mpc import build_full_state_ocp
+    from groundstation.control.rti import lagrangian_hessian
+
+    rng = np.random.default_rng(4)
+    full_layout = KnodeLayout(hidden=6)
+    full = build_full_state_ocp(cfg("rti", rk4_substeps=substeps), NOMINAL, full_layout)
+    x_full = hover_state((0.2, -0.1, 1.0), yaw_rad=0.3)
+    x_full[3:6] = [0.5, -0.3, 0.2]
+    x_full[6:10] = [0.97, 0.15, -0.12, 0.1]
+    x_full[6:10] /= np.linalg.norm(x_full[6:10])
+    x_full[10:13] = [2.0, -1.5, 0.7]
+    p_full = np.concatenate([random_theta(full_layout, 1), [0.3, -0.2, 0.5, 8.0, -5.0, 2.0]])
+    accel_layout = KnodeLayout(hidden=4, n_in=9, n_out=6)
+    accel = build_accel_ocp(AccelMpcConfig(rk4_substeps=substeps), accel_layout)
+    p_accel = np.concatenate([rng.normal(0, 0.5, accel_layout.n_params), [0.1, -0.2, 0.3]])
+    cases = [
+        (full, x_full, [HOVER_N * 1.2, 1e-3, -2e-3, 5e-4], p_full),
+        (accel, rng.normal(0, 1, 6), [0.5, -1.0, 0.3], p_accel),
+    ]
+    for ocp, x, u, p in cases:
+        lam = rng.normal(0, 1, ocp.nx)
+        got = np.array(lagrangian_hessian(ocp)(x, u, p, lam))
+        want = np.array(lagrangian_hessian(dataclasses.replace(ocp, xdot=None))(x, u, p, lam))
+        assert got.shape == (ocp.nx + ocp.nu,) * 2
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.max(np.abs(want)))
+        xs, us = ca.SX.sym("x", ocp.nx), ca.SX.sym("u", ocp.nu)
+        first = ca.hessian(ca.dot(lam, ocp.xdot(xs, us, p)), ca.vertcat(xs, us))[0]
+        first = ocp.dt_s * np.array(ca.Function("h", [xs, us], [first])(x, u))
+        assert np.max(np.abs(first - want)) > 1e-2 * np.max(np.abs(want))
+
+
+def test_sqp_with_the_lagrangian_hessian_converges_quadratically_to_ipopt():
+    """From IPOPT's optimum with the inputs perturbed by 1 % of their range, one QP per call
+    with the Lagrangian Hessian (Newton's method) is within 1e-4 of IPOPT's plan after two
+    QPs and within IPOPT's own tolerance (1e-5) after three, on every fixed problem. Gauss–
+    Newton from the same starts does not settle on this network: after six QPs it is still
+    1e-4 or more away on some problem (the divergence that motivates the Hessian)."""
+    import time
+
+    layout = KnodeLayout(hidden=4)
+    theta, d_hat = random_theta(layout), np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0])
+    ipopt = FullStateMpc(cfg("ipopt"), NOMINAL, layout, True)
+    u_range = np.array([0.575, 6e-3, 6e-3, 1.5e-3])
+    far = time.perf_counter() + 1e9
+    worst = {}
+    for hessian in ("gauss_newton", "lagrangian"):
+        rti = FullStateMpc(
+            cfg("rti", rti_hessian=hessian, rti_condensing="numpy"), NOMINAL, layout, True
+        )
+        backend, params = rti._core.backend, rti._params(theta, d_hat)
+        errors = []
+        for x0, x_ref, u_ref in fixed_problems():
+            ipopt.reset()
+            opt = ipopt.solve(x0, x_ref, u_ref, theta=theta, d_hat=d_hat)
+            assert opt.success
+            rng = np.random.default_rng(0)
+            X, U = opt.x_traj.copy(), opt.u_traj + 1e-2 * u_range * rng.normal(size=(8, 4))
+            errs = []
+            for _ in range(6):
+                r = backend.solve(x0, x_ref, u_ref, params, X, U, far, time.perf_counter)
+                assert r.success, r.status
+                X, U = r.x_traj, r.u_traj
+                errs.append(float(np.max(np.abs(U - opt.u_traj) / u_range)))
+            errors.append(errs)
+        worst[hessian] = np.max(errors, axis=0)
+    assert worst["lagrangian"][1] < 1e-4 and worst["lagrangian"][2] < 1e-5, worst
+    assert worst["gauss_newton"][5] > 1e-4, worst
+
+
+def test_lagrangian_riccati_shortcut_matches_the_condensed_qp():
+    """With the Lagrangian Hessian, the Riccati shortcut (stage blocks L_k in the recursion)
+    and the condensed daqp QP (L_k condensed by hand) give the same plan, to 1e-9 of the
+    input range, including when the Hessian had to be projected to keep the QP convex."""
+    layout = KnodeLayout(hidden=4)
+    kw = dict(theta=random_theta(layout), d_hat=np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+    mpcs = {
+        first: FullStateMpc(
+            cfg(
+                "rti",
+                rti_hessian="lagrangian",
+                rti_condensing="numpy",
+                rti_unconstrained_first=first,
+                rti_iterations=3,
+            ),
+            NOMINAL,
+            layout,
+            True,
+        )
+        for first in (True, False)
+    }
+    u_range = np.array([0.575, 6e-3, 6e-3, 1.5e-3])
+    qps = [mpc._core.backend.qp for mpc in mpcs.values()]
+    for bend in (False, True):
+        for qp in qps:
+            qp._lag = _with_negative_curvature(qp, bend)
+        for x0, x_ref, u_ref in fixed_problems():
+            sols = {}
+            for first, mpc in mpcs.items():
+                mpc.reset()
+                sols[first] = mpc.solve(x0, x_ref, u_ref, **kw)
+                assert sols[first].fallback == "none"
+            np.testing.assert_allclose(
+                sols[True].u_traj / u_range, sols[False].u_traj / u_range, rtol=0, atol=1e-9
+            )
+    assert qps[0].n_unconstrained > 0  # the shortcut was taken
+    assert qps[0].n_projected == qps[1].n_projected > 0  # same decisions, both paths tested
+
+
+def _with_negative_curvature(qp, bend: bool):
+    """``qp``'s Lagrangian-Hessian evaluator, with (``bend``) a large negative curvature added
+    on the thrust of every stage, which makes the QP non-convex unless projected."""
+    evaluate = getattr(qp._lag, "original", qp._lag)
+
+    def bent():
+        evaluate()
+        if bend:
+            nw = qp.nx + qp.nu
+            qp.L.reshape(qp.n, nw, nw)[:, qp.nx, qp.nx] -= 1e3
+
+    bent.original = evaluate
+    return bent
+
+
+def test_lagrangian_hessian_needs_the_condensed_numpy_path():
+    """The Hessian is built into the numpy condensing and the Riccati shortcut only; other
+    QP paths are a clear configuration error, not a silent Gauss–Newton."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="needs qp_solver = 'daqp' and numpy condensing"):
+        cfg("rti", rti_hessian="lagrangian", qp_solver="hpipm")
+    with pytest.raises(ValidationError, match="numpy condensing"):
+        cfg("rti", rti_hessian="lagrangian", rti_condensing="compiled")

@@ -121,6 +121,13 @@ class MpcConfig:
     """Step length α of each Gauss–Newton step (1: the plain RTI). α < 1 keeps the fixed
     points (KKT points of eq. 4) and makes iterating to convergence from a cold start robust
     when the moments are cheap and the model is nonlinear."""
+    rti_hessian: Literal["gauss_newton", "lagrangian"] = "gauss_newton"
+    """QP Hessian of the RTI back-end. ``gauss_newton``: the cost's (exact, constant) plus the
+    input constraint's curvature. ``lagrangian`` adds the dynamics' curvature,
+    ``dt ∇²_{x,u}(λᵀ ẋ)`` per stage with the costates λ at the linearization point, projected
+    per stage onto the positive semidefinite matrices when the QP would not be convex
+    (daqp with numpy condensing only). Gauss–Newton alone can be locally divergent when the
+    network is curved and the inputs are cheap (``bench/rti_convergence.py``)."""
     rti_step_tol: NonNegFloat = 0.0
     """RTI stops iterating early once max |Δu| falls below this (0: always all iterations)."""
     rti_condensing: Literal["auto", "numpy", "compiled"] = "auto"
@@ -158,6 +165,13 @@ class MpcConfig:
                 raise ValueError(f"{key} needs {n} numbers, got {got}")
         if self.thrust_min_N >= self.thrust_max_N:
             raise ValueError("thrust_min_N must be below thrust_max_N")
+        if self.rti_hessian == "lagrangian" and (
+            self.qp_solver != "daqp" or self.rti_condensing == "compiled"
+        ):
+            raise ValueError(
+                "rti_hessian = 'lagrangian' needs qp_solver = 'daqp' and numpy condensing"
+                f" (got qp_solver = '{self.qp_solver}', rti_condensing = '{self.rti_condensing}')"
+            )
         return self
 
     @property

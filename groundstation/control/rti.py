@@ -12,6 +12,15 @@ solution) and solves one QP (or ``rti_iterations``), in absolute variables
 The cost is linear least squares, so its Gauss–Newton Hessian is exact and constant; the
 dynamics and any nonlinear input constraint are linearized, and a curved constraint adds its
 share of the Lagrangian Hessian with the multipliers of the previous QP (condensed path).
+
+``rti_hessian = "lagrangian"`` (``configs/mpc/full_sqp.toml``) adds the dynamics' share too,
+``½ Σ Δw_kᵀ ∇²(λ_{k+1}ᵀF)(x̄_k, ū_k) Δw_k`` (:func:`lagrangian_hessian`), with the costates
+λ at the linearization point, which makes each QP a Newton step. Gauss–Newton drops this
+curvature, and with the trained KNODE-32 and σ̂ the real-time iteration is then locally
+divergent (``bench/rti_convergence.py``; Newton converges quadratically, tested). When the
+QP would not be convex, every stage's block is projected onto the positive semidefinite
+matrices (:meth:`_CondensedQp._project_lagrangian`). The Hessian is evaluated at a step's
+first QP and kept for its later ones.
 A fixed point of these iterations satisfies the KKT conditions of eq. (4), so iterated to
 convergence this back-end reaches IPOPT's solution (``tests/test_rti.py``). With
 ``rti_iterations = 1`` (the default) it is the real-time iteration: one QP per step. The
@@ -164,6 +173,80 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
     )
 
 
+def lagrangian_hessian(ocp: OcpDefinition) -> ca.Function:
+    """``L = lag_hess(x, u, p, lam)``: the dynamics' share of the Lagrangian Hessian of one
+    interval, ``∇²_{(x,u)} λᵀF(x, u, p)`` (nx + nu square, dense), λ the costate of the
+    interval's end.
+
+    With ``ocp.xdot`` it is chained through the RK4 stages, as :func:`rk4_linearization`
+    chains the Jacobians: the only nonlinear nodes are the stage evaluations
+    ``k_i = f(z_i, u)`` (the rest is affine), so ``∇²(λᵀF) = Σ_i J_iᵀ ∇²(μ_iᵀ f)(z_i, u) J_i``
+    with ``J_i = ∂(z_i, u)/∂(x, u)`` the stage points' Jacobians and ``μ_i`` the adjoints of
+    ``k_i`` (one backward sweep). The same numbers as AD of the expanded map (tested), at a
+    fraction of its code. Without ``xdot``: AD of ``ocp.dynamics``.
+    """
+    nx, nu = ocp.nx, ocp.nu
+    nw = nx + nu
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    p, lam = ca.SX.sym("p", ocp.n_params), ca.SX.sym("lam", nx)
+    if ocp.xdot is None:
+        L = ca.hessian(ca.dot(lam, ocp.dynamics(x, u, p)), ca.vertcat(x, u))[0]
+        return ca.Function(
+            f"{ocp.name}_lag_hess", [x, u, p, lam], [ca.densify(L)], ["x", "u", "p", "lam"], ["L"]
+        )
+    zs, mus = ca.SX.sym("z", nx), ca.SX.sym("mu", nx)
+    f = ocp.xdot(zs, u, p)
+    f_jac = ca.Function(
+        f"{ocp.name}_xdot_fzu", [zs, u, p], [f, ca.jacobian(f, zs), ca.jacobian(f, u)]
+    )
+    f_hess = ca.Function(
+        f"{ocp.name}_xdot_hess",
+        [zs, u, p, mus],
+        [ca.hessian(ca.dot(mus, f), ca.vertcat(zs, u))[0]],
+    )
+    xm, um = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    pm, lamm = ca.MX.sym("p", ocp.n_params), ca.MX.sym("lam", nx)
+    h = ocp.dt_s / ocp.rk4_substeps
+    # Forward: each stage's point z_i, its Jacobian Z_i = ∂z_i/∂(x, u) and f_z(z_i).
+    nodes = []  # per substep: [(z, Z, f_z)] × 4
+    xk = xm
+    Xw = ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nu))  # ∂x/∂(x, u)
+    for _ in range(ocp.rk4_substeps):
+        stages, ks, Ks, z, Z = [], [], [], xk, Xw
+        for c in (0.5, 0.5, 1.0, None):
+            fz, f_z, f_u = f_jac(z, um, pm)
+            K = ca.mtimes(f_z, Z) + ca.horzcat(ca.MX.zeros(nx, nx), f_u)  # ∂k_i/∂(x, u)
+            stages.append((z, Z, f_z))
+            ks.append(fz)
+            Ks.append(K)
+            if c is not None:
+                z, Z = xk + c * h * fz, Xw + c * h * K
+        xk = xk + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+        Xw = Xw + h / 6 * (Ks[0] + 2 * Ks[1] + 2 * Ks[2] + Ks[3])
+        nodes.append(stages)
+    # Backward: adjoints μ_i of k_i, from λ at the end.
+    L = ca.MX.zeros(nw, nw)
+    xbar = lamm
+    sel_u = ca.horzcat(ca.MX.zeros(nu, nx), ca.MX.eye(nu))
+    for stages in reversed(nodes):
+        kbar = [h / 6 * xbar, h / 3 * xbar, h / 3 * xbar, h / 6 * xbar]
+        xbar_prev = xbar
+        for i in (3, 2, 1, 0):
+            z, Z, f_z = stages[i]
+            mu = kbar[i]
+            zbar = ca.mtimes(f_z.T, mu)
+            if i > 0:
+                kbar[i - 1] = kbar[i - 1] + (h if i == 3 else h / 2) * zbar
+            xbar_prev = xbar_prev + zbar
+            J = ca.vertcat(Z, sel_u)
+            L = L + ca.mtimes([J.T, f_hess(z, um, pm, mu), J])
+        xbar = xbar_prev
+    L = 0.5 * (L + L.T)
+    return ca.Function(
+        f"{ocp.name}_lag_hess", [xm, um, pm, lamm], [ca.densify(L)], ["x", "u", "p", "lam"], ["L"]
+    )
+
+
 class RtiBackend:
     """Gauss–Newton RTI on compiled stage functions; see the module docstring."""
 
@@ -172,6 +255,7 @@ class RtiBackend:
         self.iterations = int(config.rti_iterations)
         self.step_tol = float(config.rti_step_tol)
         self.damping = float(config.rti_step_damping)
+        self.hessian = getattr(config, "rti_hessian", "gauss_newton")
         n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
 
         # --- stage linearization, compiled once and cached on disk ---------------------------
@@ -198,6 +282,9 @@ class RtiBackend:
                 ["h", "J", "H_lag"],
             )
             hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
+        lag_map = None
+        if self.hessian == "lagrangian":
+            lag_map = lagrangian_hessian(ocp).map(f"{ocp.name}_lag_hess_map", "serial", n, [2], [])
 
         def compile_all(functions: list[ca.Function], prefix: str) -> dict[str, ca.Function]:
             return compile_functions(
@@ -207,14 +294,17 @@ class RtiBackend:
         # Two libraries: the stage functions (they hold the model, so a new network layout
         # or nominal mass recompiles them) and, for the condensed path, the structure
         # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
-        stage = compile_all([f for f in (lin_map, hlin_map) if f is not None], ocp.name)
+        stage = compile_all([f for f in (lin_map, hlin_map, lag_map) if f is not None], ocp.name)
         self.stage_functions = stage
         lin_map = stage[lin_map.name()]
         hlin_map = None if hlin_map is None else stage[hlin_map.name()]
+        lag_map = None if lag_map is None else stage[lag_map.name()]
         if config.qp_solver in CONDENSED_SOLVERS:
             mode = config.rti_condensing
             if mode == "auto":  # measured: see _CondensedQp._numpy_condense
-                mode = "compiled" if nx <= 6 else "numpy"
+                mode = "compiled" if nx <= 6 and lag_map is None else "numpy"
+            if lag_map is not None and mode != "numpy":
+                raise ValueError("rti_hessian = 'lagrangian' needs numpy condensing")
             self.qp = _CondensedQp(
                 ocp,
                 config.qp_solver,
@@ -223,7 +313,10 @@ class RtiBackend:
                 lambda fns: compile_all(fns, _structure_tag(ocp)),
                 mode,
                 unconstrained_first=bool(getattr(config, "rti_unconstrained_first", True)),
+                lag_map=lag_map,
             )
+        elif lag_map is not None:
+            raise ValueError("rti_hessian = 'lagrangian' needs qp_solver = 'daqp'")
         else:
             self.qp = _SparseQp(ocp, config.qp_solver, lin_map, hlin_map)
         # A second QP solver for the same linearisation, tried when the first one fails.
@@ -254,7 +347,9 @@ class RtiBackend:
             if done and clock() >= deadline:
                 status = "deadline"
                 break
-            Xn, Un, ok, qp_status = self.qp.iterate(Xb, Ub, x0, Xr, Ur, params)
+            # The Lagrangian Hessian is evaluated at the first iteration only and kept for the
+            # later ones (measured: better tracking and faster than re-evaluating it).
+            Xn, Un, ok, qp_status = self.qp.iterate(Xb, Ub, x0, Xr, Ur, params, done == 0)
             if not ok and self.backup_qp is not None:
                 Xn, Un, ok, backup_status = self.backup_qp.iterate(Xb, Ub, x0, Xr, Ur, params)
                 self.n_backup_used += 1
@@ -346,7 +441,7 @@ class _SparseQp:
             f"{ocp.name}_rti_unstack", [z, x0], list(_unstack(z, x0, nx, nu, n))
         )
 
-    def iterate(self, Xb, Ub, x0, Xr, Ur, params):
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params, new_hessian=True):  # Gauss–Newton only
         g, a, lba, uba, z0 = self._assemble(Xb, Ub, x0, Xr, Ur, params)
         sol = self._qp(h=self._H, g=g, a=a, lba=lba, uba=uba, lbx=self._lbz, ubx=self._ubz, x0=z0)
         stats = self._qp.stats()
@@ -392,16 +487,21 @@ class _CondensedQp:
         compile_structure,
         mode: str = "compiled",
         unconstrained_first: bool = True,
+        lag_map=None,
     ) -> None:
-        """``lin_map``, ``hlin_map``: the (compiled) stage functions mapped over the horizon;
+        """``lin_map``, ``hlin_map``, ``lag_map``: the (compiled) stage functions mapped over
+        the horizon (``lag_map``: :func:`lagrangian_hessian`, or None for Gauss–Newton);
         ``compile_structure(functions)`` compiles the Riccati and condensing functions."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+        if lag_map is not None and mode != "numpy":
+            raise ValueError("the Lagrangian Hessian needs numpy condensing")
         self.mode = mode
         self.ocp, self.n, self.nx, self.nu, self.nh = ocp, n, nx, nu, nh
         half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
         self.scale = np.tile(np.where(np.isfinite(half_range), half_range, 1.0), n)
         functions = []
-        riccati = _riccati_function(ocp) if unconstrained_first else None
+        lagrangian = lag_map is not None
+        riccati = _riccati_function(ocp, lagrangian) if unconstrained_first else None
         if riccati is not None:
             functions.append(riccati)
         if mode == "compiled":
@@ -424,6 +524,8 @@ class _CondensedQp:
         """Iterations answered by the unconstrained optimum (no QP solver call)."""
         self.n_qp = 0
         """Iterations that condensed the QP and called the solver."""
+        self.n_projected = 0
+        """Iterations whose Lagrangian Hessian was projected to keep the QP convex."""
         # Buffers. CasADi is column-major, so a (rows, cols) CasADi matrix is a C-order numpy
         # array of shape (cols, rows).
         self.X_lin, self.U_lin = np.zeros((n, nx)), np.zeros((n, nu))
@@ -460,10 +562,24 @@ class _CondensedQp:
                 {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
             )
             data |= {"Hk": self.Hk, "Jk": self.Jk, "Hlag": self.H_lag}
+        self._lag = None
+        nw = nx + nu
+        if lagrangian:
+            self.lam = np.zeros((n, nx))  # lam[k]: costate of x_{k+1}
+            self.L = np.zeros((n * nw, nw))  # rows k·nw…: L_k (symmetric)
+            self.Quu = np.zeros((n * nu, nu))
+            self._lag = _bind(
+                lag_map,
+                {"x": self.X_lin, "u": self.U_lin, "p": self.params, "lam": self.lam},
+                {"L": self.L},
+            )
         self._riccati = None
         if riccati is not None:
             out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
-            self._riccati = _bind(compiled[riccati.name()], data, out)
+            ric_data = data
+            if lagrangian:
+                ric_data, out = data | {"L": self.L}, out | {"Quu": self.Quu}
+            self._riccati = _bind(compiled[riccati.name()], ric_data, out)
         if mode == "compiled":
             self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
             outputs = {"H": self.H, "g": self.g, "G": self.G, "s": self.s, "a": self.a_nz}
@@ -481,7 +597,9 @@ class _CondensedQp:
         qp_out = {"x": self.z, "cost": self.cost, "lam_a": self.lam_a, "lam_x": self.lam_x}
         self._solve_qp = _bind(self._qp, qp_in, qp_out)
 
-    def iterate(self, Xb, Ub, x0, Xr, Ur, params):
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params, new_hessian=True):
+        """One QP at the linearization point (Xb, Ub); ``new_hessian``: evaluate the
+        Lagrangian Hessian there (else keep the last one)."""
         n = self.n
         self.X_lin[0] = x0
         self.X_lin[1:] = Xb[:, 1:n].T
@@ -492,8 +610,17 @@ class _CondensedQp:
         self._lin()
         if self._hlin is not None:
             self._hlin()
+        projected = False
+        if self._lag is not None and new_hessian:
+            self._costates(Xb[:, n])
+            self._lag()
         if self._riccati is not None:
             self._riccati()
+            if self._lag is not None and not _positive_definite(self.Quu.reshape(n, -1, self.nu)):
+                # Q_uu of every stage is positive definite iff the condensed QP is convex.
+                self._project_lagrangian()
+                projected = True
+                self._riccati()
             # viol is the largest constraint violation (≤ 0: all satisfied); the sum is a
             # cheap test that no NaN or inf slipped through (C's fmax drops a NaN).
             if self.viol[0] <= 0.0 and np.isfinite(self.U_free.sum() + self.X_pred.sum()):
@@ -502,6 +629,9 @@ class _CondensedQp:
                 return np.column_stack([x0, self.X_pred.T]), self.U_free.T.copy(), True, "ok"
         self.n_qp += 1
         self._condense()
+        if self._lag is not None and not projected and not _positive_definite(self.H[None]):
+            self._project_lagrangian()
+            self._condense()
         np.clip(self.U_lin.ravel() / self.scale, self.lbz, self.ubz, out=self.z0)
         self.z[:] = np.nan
         self._solve_qp()
@@ -511,6 +641,28 @@ class _CondensedQp:
         self._predict()
         U = (self.z * self.scale).reshape(n, self.nu).T
         return np.column_stack([x0, self.X_pred.T]), U, ok, why
+
+    def _costates(self, x_last: np.ndarray) -> None:
+        """Costates at the linearization point, the multipliers of the dynamics there:
+        ``λ_N = 2P(x̄_N − x_r,N)``, ``λ_k = 2Q(x̄_k − x_r,k) + A_kᵀλ_{k+1}`` (stationarity in
+        x_k; no state constraints), stored as ``lam[k] = λ_{k+1}``."""
+        n, lam = self.n, self.lam
+        At = self.A.reshape(n, self.nx, self.nx)  # At[k] = A_kᵀ (CasADi is column-major)
+        lam[n - 1] = 2.0 * self.ocp.p_diag * (x_last - self.Xr[n])
+        q2 = 2.0 * self.ocp.q_diag
+        for k in range(n - 2, -1, -1):
+            lam[k] = q2 * (self.X_lin[k + 1] - self.Xr[k + 1]) + At[k + 1] @ lam[k + 1]
+
+    def _project_lagrangian(self) -> None:
+        """Each stage's L_k onto the positive semidefinite matrices (eigenvalues clipped at
+        0): the QP is then convex, and its fixed points do not move (only curvature
+        changes). Used only when the exact QP would not be convex, which keeps Newton's fast
+        convergence near a solution, where the condensed Hessian is positive definite."""
+        nw = self.nx + self.nu
+        L3 = self.L.reshape(self.n, nw, nw)
+        ev, V = np.linalg.eigh(L3)
+        L3[:] = np.einsum("kij,kj,klj->kil", V, np.maximum(ev, 0.0), V)
+        self.n_projected += 1
 
     def _numpy_condense(self) -> None:
         """The same condensing as :func:`_condensing_functions`, in numpy.
@@ -555,6 +707,8 @@ class _CondensedQp:
                 # ½ Δuᵀ L Δu with Δu = u − ū: ½ L on the (half) Hessian, −½ L ū on g.
                 H[k * nu : (k + 1) * nu, k * nu : (k + 1) * nu] += 0.5 * L3[k]
             g -= 0.5 * np.einsum("kij,kj->ki", L3, self.U_lin).ravel()
+        if self._lag is not None:
+            self._add_lagrangian(H, g)
         r = np.tile(self.ocp.r_diag, n)
         H[np.diag_indices_from(H)] += r
         g -= r * self.Ur.ravel()
@@ -567,6 +721,31 @@ class _CondensedQp:
             self.a_nz[:] = (J3 * sig.reshape(n, nu)[:, :, None]).ravel()
             self.lba[:] = (self.ocp.h_lb[None, :] - shift).ravel()
             self.uba[:] = (self.ocp.h_ub[None, :] - shift).ravel()
+
+    def _add_lagrangian(self, H: np.ndarray, g: np.ndarray) -> None:
+        """``½ Δw_kᵀ L_k Δw_k`` per stage, ``Δw_k = (x_k − x̄_k, u_k − ū_k)`` with
+        ``x_k = Γ_{k−1} U + s_{k−1}``: ``½ S_kᵀ L_k S_k`` on the (half) Hessian and
+        ``½ S_kᵀ L_k d_k`` on g, with ``S_k = [Γ_{k−1}; E_k]`` and ``d_k`` the affine part."""
+        n, nx, nu = self.n, self.nx, self.nu
+        L3 = self.L.reshape(n, nx + nu, nx + nu)
+        s = self.s.reshape(n, nx)
+        for k in range(n):
+            Lxx, Lxu, Luu = L3[k, :nx, :nx], L3[k, :nx, nx:], L3[k, nx:, nx:]
+            c = slice(k * nu, (k + 1) * nu)
+            d_u = -self.U_lin[k]
+            H[c, c] += 0.5 * Luu
+            if k == 0:  # x_0 is the measurement, not a variable
+                g[c] += 0.5 * (Luu @ d_u)
+                continue
+            m = k * nu
+            Gk = self.G3[k - 1, :, :m]
+            d_x = s[k - 1] - self.X_lin[k]
+            cross = 0.5 * (Gk.T @ Lxu)
+            H[:m, :m] += 0.5 * (Gk.T @ Lxx @ Gk)
+            H[:m, c] += cross
+            H[c, :m] += cross.T
+            g[:m] += 0.5 * (Gk.T @ (Lxx @ d_x + Lxu @ d_u))
+            g[c] += 0.5 * (Lxu.T @ d_x + Luu @ d_u)
 
     def _numpy_predict(self) -> None:
         n, nu = self.n, self.nu
@@ -598,6 +777,15 @@ class _CondensedQp:
         if stat > tol or viol > tol * (1.0 + np.max(np.abs(z))):
             return False, f"KKT check failed (stationarity {stat:.1e}, infeasibility {viol:.1e})"
         return True, "ok"
+
+
+def _positive_definite(blocks: np.ndarray) -> bool:
+    """Whether every matrix of the stack ``blocks`` (k, m, m) is positive definite."""
+    try:
+        np.linalg.cholesky(blocks)
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 def _bind(fn: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
@@ -653,10 +841,10 @@ def _stage_data_symbols(ocp: OcpDefinition):
     return sym
 
 
-def _riccati_function(ocp: OcpDefinition) -> ca.Function:
-    """``riccati(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag]) -> (U, X, viol)``: the optimum of
-    the linearized QP without its inequalities, by a backward Riccati recursion and a forward
-    rollout, and the largest violation of the inequalities there (≤ 0: all hold).
+def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Function:
+    """``riccati(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag][, L]) -> (U, X, viol[, Quu])``: the
+    optimum of the linearized QP without its inequalities, by a backward Riccati recursion and
+    a forward rollout, and the largest violation of the inequalities there (≤ 0: all hold).
 
     Value function ``V_k(x) = xᵀ S_k x + 2 s_kᵀ x``, from ``S_N = P``, ``s_N = −P x_r,N``.
     With ``x_{k+1} = A x + B u + c``, ``c = F − A x̄ − B ū`` and the input cost
@@ -665,9 +853,17 @@ def _riccati_function(ocp: OcpDefinition) -> ca.Function:
         w = S c + s,  Q_uu = R̃ + Bᵀ S B,  Q_ux = Bᵀ S A,  q_u = Bᵀ w − r̃
         u = K x + k,  K = −Q_uu⁻¹ Q_ux,  k = −Q_uu⁻¹ q_u
         S ← Q + Aᵀ S A + Q_uxᵀ K,  s ← Aᵀ w − Q x_r + Q_uxᵀ k
+
+    With ``lagrangian``, the dynamics' curvature ``½ Δwᵀ L_k Δw`` (``Δw = (x − x̄, u − ū)``,
+    ``L_k`` the input ``L``) joins the stage cost: ``Q̃ = Q + ½L_xx``, ``R̃ += ½L_uu``,
+    ``Q_ux += ½L_xuᵀ``, ``q̃ = Q x_r + ½(L_xx x̄ + L_xu ū)``, ``r̃ += ½L_ux x̄``, and each
+    stage's ``Q_uu`` is returned: all positive definite iff the condensed QP is convex.
     """
     n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
+    nw = nx + nu
     sym = _stage_data_symbols(ocp)
+    if lagrangian:
+        sym["L"] = ca.MX.sym("L", nw, nw * n)
     F, A, B, Xl, Ul, Xr, Ur = (sym[k] for k in ("F", "A", "B", "Xl", "Ul", "Xr", "Ur"))
     Q, R, P = (ca.DM(np.diag(d)) for d in (ocp.q_diag, ocp.r_diag, ocp.p_diag))
     # Q_uu is small (nu × nu) and positive definite: solved symbolically, inlined.
@@ -678,24 +874,37 @@ def _riccati_function(ocp: OcpDefinition) -> ca.Function:
     Bs = [B[:, k * nu : (k + 1) * nu] for k in range(n)]
     cs = [F[:, k] - ca.mtimes(As[k], Xl[:, k]) - ca.mtimes(Bs[k], Ul[:, k]) for k in range(n)]
     S, s = ca.MX(P), -ca.mtimes(P, Xr[:, n])
-    gains = [None] * n
+    gains, Quus = [None] * n, [None] * n
     for k in range(n - 1, -1, -1):
         Rt, rt = ca.MX(R), ca.mtimes(R, Ur[:, k])
+        Qt, qt = ca.MX(Q), ca.mtimes(Q, Xr[:, k])
         if nh:
             L = sym["Hlag"][:, k * nu : (k + 1) * nu]
             Rt, rt = Rt + 0.5 * L, rt + 0.5 * ca.mtimes(L, Ul[:, k])
+        Nt = None
+        if lagrangian:
+            Lk = sym["L"][:, k * nw : (k + 1) * nw]
+            Lxx, Lxu, Luu = Lk[:nx, :nx], Lk[:nx, nx:], Lk[nx:, nx:]
+            Rt = Rt + 0.5 * Luu
+            rt = rt + 0.5 * (ca.mtimes(Lxu.T, Xl[:, k]) + ca.mtimes(Luu, Ul[:, k]))
+            Qt = Qt + 0.5 * Lxx
+            qt = qt + 0.5 * (ca.mtimes(Lxx, Xl[:, k]) + ca.mtimes(Lxu, Ul[:, k]))
+            Nt = 0.5 * Lxu.T
         w = ca.mtimes(S, cs[k]) + s
         SB = ca.mtimes(S, Bs[k])
         Quu = Rt + ca.mtimes(Bs[k].T, SB)
         Qux = ca.mtimes(SB.T, As[k])
+        if Nt is not None:
+            Qux = Qux + Nt
+        Quus[k] = Quu
         qu = ca.mtimes(Bs[k].T, w) - rt
         sol = small_solve(Quu, ca.horzcat(Qux, qu))
         K, kff = -sol[:, :nx], -sol[:, nx]
         gains[k] = (K, kff)
         if k > 0:
-            S = Q + ca.mtimes([As[k].T, S, As[k]]) + ca.mtimes(Qux.T, K)
+            S = Qt + ca.mtimes([As[k].T, S, As[k]]) + ca.mtimes(Qux.T, K)
             S = 0.5 * (S + S.T)
-            s = ca.mtimes(As[k].T, w) - ca.mtimes(Q, Xr[:, k]) + ca.mtimes(Qux.T, kff)
+            s = ca.mtimes(As[k].T, w) - qt + ca.mtimes(Qux.T, kff)
     x = Xl[:, 0]
     us, xs = [], []
     for k in range(n):
@@ -725,12 +934,12 @@ def _riccati_function(ocp: OcpDefinition) -> ca.Function:
                 viol.append(ocp.h_lb[i] - h_lin[i, :].T)
             if np.isfinite(ocp.h_ub[i]):
                 viol.append(h_lin[i, :].T - ocp.h_ub[i])
+    outputs, names = [U, X, ca.mmax(ca.vertcat(*viol))], ["U", "X", "viol"]
+    if lagrangian:
+        outputs, names = [*outputs, ca.horzcat(*Quus)], [*names, "Quu"]
+    suffix = "_lag" if lagrangian else ""
     return ca.Function(
-        f"{_structure_tag(ocp)}_riccati",
-        list(sym.values()),
-        [U, X, ca.mmax(ca.vertcat(*viol))],
-        list(sym.keys()),
-        ["U", "X", "viol"],
+        f"{_structure_tag(ocp)}_riccati{suffix}", list(sym.values()), outputs, list(sym), names
     )
 
 
