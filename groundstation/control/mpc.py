@@ -34,8 +34,10 @@ Design choices:
 
 Back-ends (registry :data:`BACKENDS`): ``"ipopt"`` (reference, exact Hessian by default) and
 ``"rti"`` (``groundstation.control.rti``, Gauss–Newton real-time iteration on compiled
-stage functions). Both solve the same :class:`OcpDefinition`, so iterated to convergence
-they agree. Every step runs under :class:`~groundstation.control.fallback.FallbackLadder`.
+stage functions, or with ``rti_hessian = "lagrangian"`` an SQP with the exact Lagrangian
+Hessian: ``configs/mpc/full_sqp.toml``). Both solve the same :class:`OcpDefinition`, so
+iterated to convergence they agree. Every step runs under
+:class:`~groundstation.control.fallback.FallbackLadder`.
 """
 
 from __future__ import annotations

@@ -248,7 +248,8 @@ def lagrangian_hessian(ocp: OcpDefinition) -> ca.Function:
 
 
 class RtiBackend:
-    """Gauss–Newton RTI on compiled stage functions; see the module docstring."""
+    """RTI on compiled stage functions, Gauss–Newton or with the Lagrangian Hessian (SQP);
+    see the module docstring."""
 
     def __init__(self, ocp: OcpDefinition, config: Any) -> None:
         self.ocp = ocp
