@@ -21,6 +21,22 @@ MODELS = {
 BACKENDS = {"ipopt": "full_ipopt", "rti": "full_rti", "sqp": "full_sqp"}
 
 
+def fly(ctrl, scenario: str, trajectory: str, duration_s: float):
+    """One closed-loop flight of ``ctrl`` on the simulated Crazyflie (a ``FlightResult``)."""
+    from firmware_sim.params import load_vehicle
+    from firmware_sim.scenario import load_scenario
+    from groundstation.experiments.closed_loop import run_flight
+    from groundstation.reference import load_trajectory
+
+    return run_flight(
+        ctrl,
+        load_vehicle("crazyflie_sim"),
+        load_scenario(scenario),
+        load_trajectory(trajectory),
+        duration_s,
+    )
+
+
 def run(
     json_path: str | None = None,
     *,
@@ -31,12 +47,8 @@ def run(
     models: tuple[str, ...] = tuple(MODELS),
     knode_path: str | None = None,
 ) -> list[dict]:
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.scenario import load_scenario
     from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import run_flight
     from groundstation.experiments.knode_sim import load_sim_knode
-    from groundstation.reference import load_trajectory
 
     knode = load_sim_knode(knode_path)
     rows = []
@@ -46,13 +58,7 @@ def run(
         for backend in backends:
             ctrl = build_controller(controller, knode, mpc=BACKENDS[backend])
             t0 = time.perf_counter()
-            r = run_flight(
-                ctrl,
-                load_vehicle("crazyflie_sim"),
-                load_scenario(scenario),
-                load_trajectory(trajectory),
-                duration_s,
-            )
+            r = fly(ctrl, scenario, trajectory, duration_s)
             wall = time.perf_counter() - t0
             st = 1e3 * r.solve_time_s
             qp = getattr(getattr(ctrl.mpc._core, "backend", None), "qp", None)

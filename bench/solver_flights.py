@@ -1,6 +1,6 @@
 """Tracking of the fast back-ends against IPOPT over several flights, not one.
 
-    python bench/solver_flights.py [--controller l1_knode_mpc_int] [--jobs 2] [--json FILE]
+    python -m bench.solver_flights [--controller l1_knode_mpc_int] [--jobs 2] [--json FILE]
 
 One flight's position RMSE is sensitive to tiny differences in the MPC's answers: IPOPT's own
 RMSE on the 15 s Case 2 circle moves by several per cent between ``ipopt_tol`` 1e-6, 1e-8
@@ -31,24 +31,17 @@ TRAJECTORIES = (
 )
 
 
-def fly(controller: str, backend: str, scenario: str, trajectory: str, duration_s: float) -> dict:
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.scenario import load_scenario
+def fly_backend(
+    controller: str, backend: str, scenario: str, trajectory: str, duration_s: float
+) -> dict:
+    from bench.solver import fly
     from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import run_flight
     from groundstation.experiments.knode_sim import load_sim_knode
-    from groundstation.reference import load_trajectory
 
     ctrl = build_controller(
         controller, load_sim_knode(None), mpc=BACKENDS[backend], mpc_budget_s=60.0
     )
-    r = run_flight(
-        ctrl,
-        load_vehicle("crazyflie_sim"),
-        load_scenario(scenario),
-        load_trajectory(trajectory),
-        duration_s,
-    )
+    r = fly(ctrl, scenario, trajectory, duration_s)
     return {
         "controller": controller,
         "backend": backend,
@@ -75,7 +68,7 @@ def main() -> int:
     ]
     with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
         rows = []
-        for row in pool.map(fly, *zip(*tasks, strict=True)):
+        for row in pool.map(fly_backend, *zip(*tasks, strict=True)):
             rows.append(row)
             print(json.dumps(row), flush=True)
     ref = {(r["scenario"], r["trajectory"]): r["rmse_m"] for r in rows if r["backend"] == "ipopt"}

@@ -245,11 +245,24 @@ def test_chain_rule_rk4_linearization_matches_ad_of_the_expanded_rk4(substeps):
     """rk4_linearization chains the continuous Jacobian through the RK4 stages by hand; the
     result must equal CasADi's AD of the expanded discrete map, for the full-state KNODE
     model (with σ̂) and for the ground station's acceleration model."""
-    from groundstation.control.accel_mpc import AccelMpcConfig, build_accel_ocp
-    from groundstation.control.mpc import build_full_state_ocp
     from groundstation.control.rti import _ad_linearization, rk4_linearization
 
-    rng = np.random.default_rng(3)
+    for ocp, x, u, p in _chain_rule_cases(substeps, np.random.default_rng(3)):
+        want = [np.array(v) for v in _ad_linearization(ocp)(x, u, p)]
+        got = [np.array(v) for v in rk4_linearization(ocp)(x, u, p)]
+        assert got[1].shape == (ocp.nx, ocp.nx) and got[2].shape == (ocp.nx, ocp.nu)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.max(np.abs(w)))
+        # and the Jacobians are not trivially equal: they differ from the identity/zero
+        assert np.max(np.abs(want[1] - np.eye(ocp.nx))) > 1e-3 and np.max(np.abs(want[2])) > 1e-3
+
+
+def _chain_rule_cases(substeps: int, rng: np.random.Generator):
+    """(ocp, x, u, p) at a tilted, spinning, moving state: the full-state KNODE model with σ̂,
+    and the ground station's acceleration model, both with ``substeps`` RK4 steps."""
+    from groundstation.control.accel_mpc import AccelMpcConfig, build_accel_ocp
+    from groundstation.control.mpc import build_full_state_ocp
+
     full_layout = KnodeLayout(hidden=6)
     full = build_full_state_ocp(cfg("rti", rk4_substeps=substeps), NOMINAL, full_layout)
     x_full = hover_state((0.2, -0.1, 1.0), yaw_rad=0.3)
@@ -261,18 +274,10 @@ def test_chain_rule_rk4_linearization_matches_ad_of_the_expanded_rk4(substeps):
     accel_layout = KnodeLayout(hidden=4, n_in=9, n_out=6)
     accel = build_accel_ocp(AccelMpcConfig(rk4_substeps=substeps), accel_layout)
     p_accel = np.concatenate([rng.normal(0, 0.5, accel_layout.n_params), [0.1, -0.2, 0.3]])
-    cases = [
+    return [
         (full, x_full, [HOVER_N * 1.2, 1e-3, -2e-3, 5e-4], p_full),
         (accel, rng.normal(0, 1, 6), [0.5, -1.0, 0.3], p_accel),
     ]
-    for ocp, x, u, p in cases:
-        want = [np.array(v) for v in _ad_linearization(ocp)(x, u, p)]
-        got = [np.array(v) for v in rk4_linearization(ocp)(x, u, p)]
-        assert got[1].shape == (ocp.nx, ocp.nx) and got[2].shape == (ocp.nx, ocp.nu)
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.max(np.abs(w)))
-        # and the Jacobians are not trivially equal: they differ from the identity/zero
-        assert np.max(np.abs(want[1] - np.eye(ocp.nx))) > 1e-3 and np.max(np.abs(want[2])) > 1e-3
 
 
 # --- SQP with the exact Lagrangian Hessian ------------------------------------------------------
@@ -285,27 +290,10 @@ def test_chain_rule_lagrangian_hessian_matches_ad_of_the_expanded_rk4(substeps):
 
     import casadi as ca
 
-    from groundstation.control.accel_mpc import AccelMpcConfig, build_accel_ocp
-    from groundstation.control.mpc import build_full_state_ocp
     from groundstation.control.rti import lagrangian_hessian
 
     rng = np.random.default_rng(4)
-    full_layout = KnodeLayout(hidden=6)
-    full = build_full_state_ocp(cfg("rti", rk4_substeps=substeps), NOMINAL, full_layout)
-    x_full = hover_state((0.2, -0.1, 1.0), yaw_rad=0.3)
-    x_full[3:6] = [0.5, -0.3, 0.2]
-    x_full[6:10] = [0.97, 0.15, -0.12, 0.1]
-    x_full[6:10] /= np.linalg.norm(x_full[6:10])
-    x_full[10:13] = [2.0, -1.5, 0.7]
-    p_full = np.concatenate([random_theta(full_layout, 1), [0.3, -0.2, 0.5, 8.0, -5.0, 2.0]])
-    accel_layout = KnodeLayout(hidden=4, n_in=9, n_out=6)
-    accel = build_accel_ocp(AccelMpcConfig(rk4_substeps=substeps), accel_layout)
-    p_accel = np.concatenate([rng.normal(0, 0.5, accel_layout.n_params), [0.1, -0.2, 0.3]])
-    cases = [
-        (full, x_full, [HOVER_N * 1.2, 1e-3, -2e-3, 5e-4], p_full),
-        (accel, rng.normal(0, 1, 6), [0.5, -1.0, 0.3], p_accel),
-    ]
-    for ocp, x, u, p in cases:
+    for ocp, x, u, p in _chain_rule_cases(substeps, rng):
         lam = rng.normal(0, 1, ocp.nx)
         got = np.array(lagrangian_hessian(ocp)(x, u, p, lam))
         want = np.array(lagrangian_hessian(dataclasses.replace(ocp, xdot=None))(x, u, p, lam))
