@@ -304,8 +304,6 @@ class RtiBackend:
             mode = config.rti_condensing
             if mode == "auto":  # measured: see _CondensedQp._numpy_condense
                 mode = "compiled" if nx <= 6 and lag_map is None else "numpy"
-            if lag_map is not None and mode != "numpy":
-                raise ValueError("rti_hessian = 'lagrangian' needs numpy condensing")
             self.qp = _CondensedQp(
                 ocp,
                 config.qp_solver,
@@ -495,7 +493,7 @@ class _CondensedQp:
         ``compile_structure(functions)`` compiles the Riccati and condensing functions."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
         if lag_map is not None and mode != "numpy":
-            raise ValueError("the Lagrangian Hessian needs numpy condensing")
+            raise ValueError("rti_hessian = 'lagrangian' needs numpy condensing")
         self.mode = mode
         self.ocp, self.n, self.nx, self.nu, self.nh = ocp, n, nx, nu, nh
         half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
