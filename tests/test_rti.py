@@ -255,6 +255,10 @@ def test_chain_rule_rk4_linearization_matches_ad_of_the_expanded_rk4(substeps):
             np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.max(np.abs(w)))
         # and the Jacobians are not trivially equal: they differ from the identity/zero
         assert np.max(np.abs(want[1] - np.eye(ocp.nx))) > 1e-3 and np.max(np.abs(want[2])) > 1e-3
+        # The SQP's variant with the nodes for the Hessian gives the same linearization.
+        with_nodes = [np.array(v) for v in rk4_linearization(ocp, with_nodes=True)(x, u, p)]
+        for g, w in zip(with_nodes[:3], got, strict=True):
+            np.testing.assert_array_equal(g, w)
 
 
 def _chain_rule_cases(substeps: int, rng: np.random.Generator):
@@ -332,9 +336,14 @@ def test_sqp_with_the_lagrangian_hessian_converges_quadratically_to_ipopt():
             rng = np.random.default_rng(0)
             X, U = opt.x_traj.copy(), opt.u_traj + 1e-2 * u_range * rng.normal(size=(8, 4))
             errs = []
+            half_range = 0.5 * (backend.ocp.u_ub - backend.ocp.u_lb)
             for _ in range(6):
                 r = backend.solve(x0, x_ref, u_ref, params, X, U, far, time.perf_counter)
                 assert r.success, r.status
+                # the diagnostic of the step's (one) QP: its change of the first input
+                u0_prev = np.clip(U[0], backend.ocp.u_lb, backend.ocp.u_ub)
+                u0_step = np.max(np.abs(r.u_traj[0] - u0_prev) / half_range)
+                np.testing.assert_allclose(backend.last_u0_steps, [u0_step], rtol=1e-12)
                 X, U = r.x_traj, r.u_traj
                 errs.append(float(np.max(np.abs(U - opt.u_traj) / u_range)))
             errors.append(errs)

@@ -125,8 +125,9 @@ class MpcConfig:
     when the moments are cheap and the model is nonlinear."""
     rti_hessian: Literal["gauss_newton", "lagrangian"] = "gauss_newton"
     """QP Hessian of the RTI back-end. ``gauss_newton``: the cost's (exact, constant) plus the
-    input constraint's curvature. ``lagrangian`` adds the dynamics' curvature,
-    ``dt ∇²_{x,u}(λᵀ ẋ)`` per stage with the costates λ at the linearization point, projected
+    input constraint's curvature. ``lagrangian`` adds the dynamics' curvature, the exact
+    ``∇²_{x,u}(λᵀF)`` of each interval's RK4 map with the costates λ at the linearization
+    point (evaluated at a step's first QP and kept for its later ones), projected
     per stage onto the positive semidefinite matrices when the QP would not be convex
     (daqp with numpy condensing only). Gauss–Newton alone can be locally divergent when the
     network is curved and the inputs are cheap (``bench/rti_convergence.py``)."""

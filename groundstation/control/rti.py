@@ -20,7 +20,9 @@ curvature, and with the trained KNODE-32 and σ̂ the real-time iteration is the
 divergent (``bench/rti_convergence.py``; Newton converges quadratically, tested). When the
 QP would not be convex, every stage's block is projected onto the positive semidefinite
 matrices (:meth:`_CondensedQp._project_lagrangian`). The Hessian is evaluated at a step's
-first QP and kept for its later ones.
+first QP and kept for its later ones; that QP's linearization also returns the RK4 stage
+points and Jacobians that the Hessian's backward sweep needs (:func:`lagrangian_backward`),
+so the forward pass through the network is not repeated.
 A fixed point of these iterations satisfies the KKT conditions of eq. (4), so iterated to
 convergence this back-end reaches IPOPT's solution (``tests/test_rti.py``). With
 ``rti_iterations = 1`` (the default) it is the real-time iteration: one QP per step. The
@@ -123,7 +125,7 @@ def _ad_linearization(ocp: OcpDefinition) -> ca.Function:
     )
 
 
-def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
+def rk4_linearization(ocp: OcpDefinition, with_nodes: bool = False) -> ca.Function:
     """``(x_next, A, B) = F_lin(x, u, p)`` of ``ocp.rk4_substeps`` RK4 steps of ``ocp.xdot``.
 
     The Jacobians are chained through the RK4 stages by hand: each stage evaluates the
@@ -135,6 +137,11 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
     17 directions through the hidden layer). Pays for large networks only; see
     :data:`CHAIN_RULE_MIN_INSTRUCTIONS`. Measured on the 56-unit online model, 20 stages:
     1.5 → 0.93 ms at the same flags (-O1 + SLP), and -O3 compiles in 17 s instead of 198 s.
+
+    ``with_nodes``: a fourth output ``nodes``, what the backward sweep of the Lagrangian
+    Hessian (:func:`lagrangian_backward`) needs from this forward pass, so that an SQP step
+    does not repeat it: per RK4 stage, its point ``z_i``, ``Z_i = ∂z_i/∂(x, u)`` and
+    ``f_x(z_i)``, as ``nx`` rows of :func:`_node_width` columns per stage.
     """
     nx, nu, n_p = ocp.nx, ocp.nu, ocp.n_params
     xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
@@ -147,9 +154,13 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
     x, u, p = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p)
     h = ocp.dt_s / ocp.rk4_substeps
     xk, A, B = x, None, ca.MX.zeros(nx, nu)  # A = None: the identity, not multiplied out
+    nodes = []
 
     def stage(z, dz_x, dz_u):
         fz, f_x, f_u = f_jac(z, u, p)
+        if with_nodes:
+            Zx = ca.MX.eye(nx) if dz_x is None else dz_x
+            nodes.append(ca.densify(ca.horzcat(z, Zx, dz_u, f_x)))
         dk_x = f_x if dz_x is None else ca.mtimes(f_x, dz_x)
         return fz, dk_x, ca.mtimes(f_x, dz_u) + f_u
 
@@ -164,12 +175,69 @@ def rk4_linearization(ocp: OcpDefinition) -> ca.Function:
         xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         A = plus(A, h / 6 * (a1 + 2 * a2 + 2 * a3 + a4))
         B = B + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+    outputs = [xk, ca.densify(A), ca.densify(B)]  # dense, written straight into numpy buffers
+    names = ["x_next", "A", "B"]
+    if with_nodes:
+        outputs.append(ca.horzcat(*nodes))
+        names.append("nodes")
     return ca.Function(
-        f"{ocp.name}_lin",
+        f"{ocp.name}_lin_nodes" if with_nodes else f"{ocp.name}_lin",
         [x, u, p],
-        [xk, ca.densify(A), ca.densify(B)],  # dense, written straight into numpy buffers
+        outputs,
         ["x", "u", "p"],
-        ["x_next", "A", "B"],
+        names,
+    )
+
+
+def _node_width(ocp: OcpDefinition) -> int:
+    """Columns per RK4 stage in ``rk4_linearization(with_nodes=True)``'s ``nodes``:
+    ``z`` (1), ``Z = ∂z/∂(x, u)`` (nx + nu), ``f_x(z)`` (nx)."""
+    return 1 + 2 * ocp.nx + ocp.nu
+
+
+def lagrangian_backward(ocp: OcpDefinition) -> ca.Function:
+    """``L = lag_back(nodes, u, p, lam)``: ``∇²_{(x,u)} λᵀF`` of one interval from the nodes
+    of its forward pass (:func:`rk4_linearization` with ``with_nodes``); see
+    :func:`lagrangian_hessian`. Needs ``ocp.xdot``."""
+    nx, nu = ocp.nx, ocp.nu
+    nw, width = nx + nu, _node_width(ocp)
+    zs, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+    p, mus = ca.SX.sym("p", ocp.n_params), ca.SX.sym("mu", nx)
+    f_hess = ca.Function(
+        f"{ocp.name}_xdot_hess",
+        [zs, u, p, mus],
+        [ca.hessian(ca.dot(mus, ocp.xdot(zs, u, p)), ca.vertcat(zs, u))[0]],
+    )
+    n_stages = 4 * ocp.rk4_substeps
+    nodes = ca.MX.sym("nodes", nx, n_stages * width)
+    um, pm, lamm = ca.MX.sym("u", nu), ca.MX.sym("p", ocp.n_params), ca.MX.sym("lam", nx)
+    h = ocp.dt_s / ocp.rk4_substeps
+    sel_u = ca.horzcat(ca.MX.zeros(nu, nx), ca.MX.eye(nu))
+    L = ca.MX.zeros(nw, nw)
+    xbar = lamm  # adjoint of the substep's end state
+    for substep in reversed(range(ocp.rk4_substeps)):
+        kbar = [h / 6 * xbar, h / 3 * xbar, h / 3 * xbar, h / 6 * xbar]
+        xbar_prev = xbar
+        for i in (3, 2, 1, 0):
+            c0 = (4 * substep + i) * width
+            z = nodes[:, c0]
+            Z = nodes[:, c0 + 1 : c0 + 1 + nw]
+            f_z = nodes[:, c0 + 1 + nw : c0 + width]
+            mu = kbar[i]  # adjoint of k_i
+            zbar = ca.mtimes(f_z.T, mu)
+            if i > 0:
+                kbar[i - 1] = kbar[i - 1] + (h if i == 3 else h / 2) * zbar
+            xbar_prev = xbar_prev + zbar
+            J = ca.vertcat(Z, sel_u)
+            L = L + ca.mtimes([J.T, f_hess(z, um, pm, mu), J])
+        xbar = xbar_prev
+    L = 0.5 * (L + L.T)
+    return ca.Function(
+        f"{ocp.name}_lag_back",
+        [nodes, um, pm, lamm],
+        [ca.densify(L)],
+        ["nodes", "u", "p", "lam"],
+        ["L"],
     )
 
 
@@ -182,11 +250,11 @@ def lagrangian_hessian(ocp: OcpDefinition) -> ca.Function:
     chains the Jacobians: the only nonlinear nodes are the stage evaluations
     ``k_i = f(z_i, u)`` (the rest is affine), so ``∇²(λᵀF) = Σ_i J_iᵀ ∇²(μ_iᵀ f)(z_i, u) J_i``
     with ``J_i = ∂(z_i, u)/∂(x, u)`` the stage points' Jacobians and ``μ_i`` the adjoints of
-    ``k_i`` (one backward sweep). The same numbers as AD of the expanded map (tested), at a
-    fraction of its code. Without ``xdot``: AD of ``ocp.dynamics``.
+    ``k_i`` (one backward sweep, :func:`lagrangian_backward`, on the forward pass's nodes).
+    The same numbers as AD of the expanded map (tested), at a fraction of its code. Without
+    ``xdot``: AD of ``ocp.dynamics``.
     """
     nx, nu = ocp.nx, ocp.nu
-    nw = nx + nu
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     p, lam = ca.SX.sym("p", ocp.n_params), ca.SX.sym("lam", nx)
     if ocp.xdot is None:
@@ -194,56 +262,12 @@ def lagrangian_hessian(ocp: OcpDefinition) -> ca.Function:
         return ca.Function(
             f"{ocp.name}_lag_hess", [x, u, p, lam], [ca.densify(L)], ["x", "u", "p", "lam"], ["L"]
         )
-    zs, mus = ca.SX.sym("z", nx), ca.SX.sym("mu", nx)
-    f = ocp.xdot(zs, u, p)
-    f_jac = ca.Function(
-        f"{ocp.name}_xdot_fzu", [zs, u, p], [f, ca.jacobian(f, zs), ca.jacobian(f, u)]
-    )
-    f_hess = ca.Function(
-        f"{ocp.name}_xdot_hess",
-        [zs, u, p, mus],
-        [ca.hessian(ca.dot(mus, f), ca.vertcat(zs, u))[0]],
-    )
     xm, um = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     pm, lamm = ca.MX.sym("p", ocp.n_params), ca.MX.sym("lam", nx)
-    h = ocp.dt_s / ocp.rk4_substeps
-    # Forward: each stage's point z_i, its Jacobian Z_i = ∂z_i/∂(x, u) and f_z(z_i).
-    nodes = []  # per substep: [(z, Z, f_z)] × 4
-    xk = xm
-    Xw = ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nu))  # ∂x/∂(x, u)
-    for _ in range(ocp.rk4_substeps):
-        stages, ks, Ks, z, Z = [], [], [], xk, Xw
-        for c in (0.5, 0.5, 1.0, None):
-            fz, f_z, f_u = f_jac(z, um, pm)
-            K = ca.mtimes(f_z, Z) + ca.horzcat(ca.MX.zeros(nx, nx), f_u)  # ∂k_i/∂(x, u)
-            stages.append((z, Z, f_z))
-            ks.append(fz)
-            Ks.append(K)
-            if c is not None:
-                z, Z = xk + c * h * fz, Xw + c * h * K
-        xk = xk + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
-        Xw = Xw + h / 6 * (Ks[0] + 2 * Ks[1] + 2 * Ks[2] + Ks[3])
-        nodes.append(stages)
-    # Backward: adjoints μ_i of k_i, from λ at the end.
-    L = ca.MX.zeros(nw, nw)
-    xbar = lamm
-    sel_u = ca.horzcat(ca.MX.zeros(nu, nx), ca.MX.eye(nu))
-    for stages in reversed(nodes):
-        kbar = [h / 6 * xbar, h / 3 * xbar, h / 3 * xbar, h / 6 * xbar]
-        xbar_prev = xbar
-        for i in (3, 2, 1, 0):
-            z, Z, f_z = stages[i]
-            mu = kbar[i]
-            zbar = ca.mtimes(f_z.T, mu)
-            if i > 0:
-                kbar[i - 1] = kbar[i - 1] + (h if i == 3 else h / 2) * zbar
-            xbar_prev = xbar_prev + zbar
-            J = ca.vertcat(Z, sel_u)
-            L = L + ca.mtimes([J.T, f_hess(z, um, pm, mu), J])
-        xbar = xbar_prev
-    L = 0.5 * (L + L.T)
+    nodes = rk4_linearization(ocp, with_nodes=True)(xm, um, pm)[3]
+    L = lagrangian_backward(ocp)(nodes, um, pm, lamm)
     return ca.Function(
-        f"{ocp.name}_lag_hess", [xm, um, pm, lamm], [ca.densify(L)], ["x", "u", "p", "lam"], ["L"]
+        f"{ocp.name}_lag_hess", [xm, um, pm, lamm], [L], ["x", "u", "p", "lam"], ["L"]
     )
 
 
@@ -283,8 +307,14 @@ class RtiBackend:
                 ["h", "J", "H_lag"],
             )
             hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
-        lag_map = None
-        if self.hessian == "lagrangian":
+        lag_map = lin_nodes_map = None
+        if self.hessian == "lagrangian" and ocp.xdot is not None:
+            # The step's first QP linearizes with the nodes that the Hessian's backward sweep
+            # reads, so the forward pass through the network is not repeated.
+            lin_nodes = rk4_linearization(ocp, with_nodes=True)
+            lin_nodes_map = lin_nodes.map(f"{ocp.name}_lin_nodes_map", "serial", n, [2], [])
+            lag_map = lagrangian_backward(ocp).map(f"{ocp.name}_lag_back_map", "serial", n, [2], [])
+        elif self.hessian == "lagrangian":
             lag_map = lagrangian_hessian(ocp).map(f"{ocp.name}_lag_hess_map", "serial", n, [2], [])
 
         def compile_all(functions: list[ca.Function], prefix: str) -> dict[str, ca.Function]:
@@ -295,11 +325,12 @@ class RtiBackend:
         # Two libraries: the stage functions (they hold the model, so a new network layout
         # or nominal mass recompiles them) and, for the condensed path, the structure
         # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
-        stage = compile_all([f for f in (lin_map, hlin_map, lag_map) if f is not None], ocp.name)
+        mapped = (lin_map, hlin_map, lag_map, lin_nodes_map)
+        stage = compile_all([f for f in mapped if f is not None], ocp.name)
         self.stage_functions = stage
-        lin_map = stage[lin_map.name()]
-        hlin_map = None if hlin_map is None else stage[hlin_map.name()]
-        lag_map = None if lag_map is None else stage[lag_map.name()]
+        lin_map, hlin_map, lag_map, lin_nodes_map = (
+            None if f is None else stage[f.name()] for f in mapped
+        )
         if config.qp_solver in CONDENSED_SOLVERS:
             mode = config.rti_condensing
             if mode == "auto":  # measured: see _CondensedQp._numpy_condense
@@ -313,6 +344,7 @@ class RtiBackend:
                 mode,
                 unconstrained_first=bool(getattr(config, "rti_unconstrained_first", True)),
                 lag_map=lag_map,
+                lin_nodes_map=lin_nodes_map,
             )
         elif lag_map is not None:
             raise ValueError("rti_hessian = 'lagrangian' needs qp_solver = 'daqp'")
@@ -322,6 +354,11 @@ class RtiBackend:
         backup = getattr(config, "qp_backup_solver", "none")
         self.backup_qp = None
         self.n_backup_used = 0
+        half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
+        self._u_scale = np.where(np.isfinite(half_range), half_range, 1.0)
+        self.last_u0_steps: list[float] = []
+        """Per QP of the last step: its change of the first input, max over the inputs of
+        ``|Δu_0|`` / half range (how far the step was from converged)."""
         if backup != "none" and backup != config.qp_solver:
             self.backup_qp = _SparseQp(ocp, backup, lin_map, hlin_map)
 
@@ -341,6 +378,7 @@ class RtiBackend:
         Xr, Ur = x_ref.T, u_ref.T
         done = 0
         status = "completed"  # all configured iterations done (the normal RTI case)
+        self.last_u0_steps = []
         for _ in range(self.iterations):
             # Our own deadline check: never start another QP once the budget is spent.
             if done and clock() >= deadline:
@@ -355,6 +393,7 @@ class RtiBackend:
                 qp_status = f"{qp_status}; backup: {backup_status}"
             done += 1
             step = float(np.max(np.abs(Un - Ub)))
+            self.last_u0_steps.append(float(np.max(np.abs(Un[:, 0] - Ub[:, 0]) / self._u_scale)))
             if self.damping < 1.0:
                 Xn = Xb + self.damping * (Xn - Xb)
                 Un = Ub + self.damping * (Un - Ub)
@@ -487,10 +526,13 @@ class _CondensedQp:
         mode: str = "compiled",
         unconstrained_first: bool = True,
         lag_map=None,
+        lin_nodes_map=None,
     ) -> None:
         """``lin_map``, ``hlin_map``, ``lag_map``: the (compiled) stage functions mapped over
-        the horizon (``lag_map``: :func:`lagrangian_hessian`, or None for Gauss–Newton);
-        ``compile_structure(functions)`` compiles the Riccati and condensing functions."""
+        the horizon (``lag_map``: None for Gauss–Newton; :func:`lagrangian_backward` with
+        ``lin_nodes_map``, the linearization that also returns its nodes, else
+        :func:`lagrangian_hessian`); ``compile_structure(functions)`` compiles the Riccati and
+        condensing functions."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
         if lag_map is not None and mode != "numpy":
             raise ValueError("rti_hessian = 'lagrangian' needs numpy condensing")
@@ -561,17 +603,24 @@ class _CondensedQp:
                 {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
             )
             data |= {"Hk": self.Hk, "Jk": self.Jk, "Hlag": self.H_lag}
-        self._lag = None
+        self._lag = self._lin_nodes = None
         nw = nx + nu
         if lagrangian:
             self.lam = np.zeros((n, nx))  # lam[k]: costate of x_{k+1}
             self.L = np.zeros((n * nw, nw))  # rows k·nw…: L_k (symmetric)
             self.Quu = np.zeros((n * nu, nu))
-            self._lag = _bind(
-                lag_map,
-                {"x": self.X_lin, "u": self.U_lin, "p": self.params, "lam": self.lam},
-                {"L": self.L},
-            )
+            lag_in = {"u": self.U_lin, "p": self.params, "lam": self.lam}
+            if lin_nodes_map is None:
+                lag_in["x"] = self.X_lin
+            else:
+                self.nodes = np.zeros(lin_nodes_map.nnz_out(lin_nodes_map.index_out("nodes")))
+                lag_in["nodes"] = self.nodes
+                self._lin_nodes = _bind(
+                    lin_nodes_map,
+                    {"x": self.X_lin, "u": self.U_lin, "p": self.params},
+                    {"x_next": self.F, "A": self.A, "B": self.B, "nodes": self.nodes},
+                )
+            self._lag = _bind(lag_map, lag_in, {"L": self.L})
         self._riccati = None
         if riccati is not None:
             out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
@@ -606,11 +655,15 @@ class _CondensedQp:
         self.params[:] = params
         self.Xr[:] = Xr.T
         self.Ur[:] = Ur.T
-        self._lin()
+        hessian = self._lag is not None and new_hessian
+        if hessian and self._lin_nodes is not None:
+            self._lin_nodes()
+        else:
+            self._lin()
         if self._hlin is not None:
             self._hlin()
         projected = False
-        if self._lag is not None and new_hessian:
+        if hessian:
             self._costates(Xb[:, n])
             self._lag()
         if self._riccati is not None:
@@ -660,7 +713,7 @@ class _CondensedQp:
         nw = self.nx + self.nu
         L3 = self.L.reshape(self.n, nw, nw)
         ev, V = np.linalg.eigh(L3)
-        L3[:] = np.einsum("kij,kj,klj->kil", V, np.maximum(ev, 0.0), V)
+        np.matmul(V * np.maximum(ev, 0.0)[:, None, :], V.transpose(0, 2, 1), out=L3)
         self.n_projected += 1
 
     def _numpy_condense(self) -> None:
