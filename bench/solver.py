@@ -2,12 +2,14 @@
 
 A 15 s Case 2 circle (3 m, 1 m/s) for each model (nominal, KNODE-32, KNODE-32 + L1 Int) and
 each back-end (IPOPT reference; real-time iteration, Gauss–Newton with one QP per step; SQP
-with the exact Lagrangian Hessian and two QPs per step), all in one invocation so the ratios
-are side by side on the same machine state.
+with the exact Lagrangian Hessian; variants such as ``sqp:rti_iterations=3``, see
+:func:`mpc_for`), all in one invocation so the ratios are side by side on the same machine
+state.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -19,6 +21,38 @@ MODELS = {
     "knode32+l1": "l1_knode_mpc_int",
 }
 BACKENDS = {"ipopt": "full_ipopt", "rti": "full_rti", "sqp": "full_sqp"}
+
+
+def mpc_for(backend: str):
+    """The MPC config of a back-end: ``ipopt``, ``rti`` or ``sqp`` (a config name), or such a
+    name with fields changed, ``NAME:field=value[:field=value…]`` (values in TOML syntax),
+    e.g. ``sqp:rti_iterations=3`` or ``ipopt:ipopt_tol=1e-10``."""
+    import tomllib
+
+    from groundstation.control.mpc import MpcConfig, load_mpc_config
+
+    name, *changes = backend.split(":")
+    if name not in BACKENDS:
+        raise ValueError(
+            f"unknown back-end {backend!r}: use {', '.join(BACKENDS)}, optionally with"
+            " :field=value changes (e.g. sqp:rti_iterations=3)"
+        )
+    if not changes:
+        return BACKENDS[name]
+    fields = {f.name for f in dataclasses.fields(MpcConfig)}
+    values = {}
+    for change in changes:
+        key, eq, text = change.partition("=")
+        if not eq or key.strip() not in fields:
+            raise ValueError(f"{backend!r}: {change!r} is not field=value of an MPC config")
+        try:
+            values[key.strip()] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ValueError(f"{backend!r}: cannot read the value of {change!r}") from None
+    try:
+        return dataclasses.replace(load_mpc_config(BACKENDS[name]), **values)
+    except Exception as exc:  # pydantic's validation error, naming the field
+        raise ValueError(f"{backend!r}: {exc}") from None
 
 
 def fly(ctrl, scenario: str, trajectory: str, duration_s: float):
@@ -35,6 +69,29 @@ def fly(ctrl, scenario: str, trajectory: str, duration_s: float):
         load_trajectory(trajectory),
         duration_s,
     )
+
+
+def _record_last_u0_steps(ctrl) -> list[float]:
+    """A list that fills, one entry per control step, with the first-input change of the
+    step's last QP (``RtiBackend.last_u0_steps``); stays empty for other back-ends."""
+    backend = getattr(ctrl.mpc._core, "backend", None)
+    steps: list[float] = []
+    if not hasattr(backend, "last_u0_steps"):
+        return steps
+    solve = backend.solve
+
+    def recording(*args, **kwargs):
+        result = solve(*args, **kwargs)
+        if backend.last_u0_steps:
+            steps.append(backend.last_u0_steps[-1])
+        return result
+
+    backend.solve = recording
+    return steps
+
+
+def _median_or_none(values: list[float], q: float = 50.0) -> float | None:
+    return float(np.percentile(values, q)) if values else None
 
 
 def run(
@@ -56,7 +113,8 @@ def run(
         if model not in models:
             continue
         for backend in backends:
-            ctrl = build_controller(controller, knode, mpc=BACKENDS[backend])
+            ctrl = build_controller(controller, knode, mpc=mpc_for(backend))
+            u0_steps = _record_last_u0_steps(ctrl)
             t0 = time.perf_counter()
             r = fly(ctrl, scenario, trajectory, duration_s)
             wall = time.perf_counter() - t0
@@ -77,6 +135,10 @@ def run(
                     "fallbacks": r.fallbacks,
                     # steps whose Lagrangian Hessian was projected to keep the QP convex
                     "hessian_projections": getattr(qp, "n_projected", None),
+                    # how far each step's last QP was from converged: its change of the first
+                    # input, scaled by the inputs' half ranges (RTI and SQP only)
+                    "last_qp_u0_step_median": _median_or_none(u0_steps),
+                    "last_qp_u0_step_p90": _median_or_none(u0_steps, 90),
                     "rmse_m": r.metrics.rmse_m,
                     "diverged": r.diverged,
                     "flight_wall_s": wall,
@@ -85,8 +147,8 @@ def run(
             print(json.dumps(rows[-1]), flush=True)
     by = {(r["model"], r["backend"]): r for r in rows}
     for model in MODELS:
-        for fast in ("rti", "sqp"):
-            if (model, "ipopt") in by and (model, fast) in by:
+        for fast in backends:
+            if fast != "ipopt" and (model, "ipopt") in by and (model, fast) in by:
                 ipopt, row = by[(model, "ipopt")], by[(model, fast)]
                 row["speedup_vs_ipopt_median"] = ipopt["median_ms"] / row["median_ms"]
                 row["rmse_ratio_vs_ipopt"] = row["rmse_m"] / ipopt["rmse_m"]

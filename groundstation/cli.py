@@ -137,7 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     solver.add_argument("--json", default=None)
     solver.add_argument("--duration", type=_positive_float, default=15.0)
     solver.add_argument(
-        "--backends", default="ipopt,rti,sqp", help="comma-separated: ipopt,rti,sqp"
+        "--backends",
+        default="ipopt,rti,sqp",
+        help="comma-separated: ipopt,rti,sqp, or one with changes, e.g. sqp:rti_iterations=3",
     )
     solver.add_argument(
         "--models", default=None, help="comma-separated: nominal,knode32,knode32+l1 (default all)"
@@ -333,7 +335,7 @@ def _cmd_bench_plant(args: argparse.Namespace) -> int:
 
 def _cmd_bench_solver(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from bench.solver import BACKENDS, MODELS, run
+    from bench.solver import MODELS, mpc_for, run
 
     def choice(flag: str, text: str, allowed) -> tuple[str, ...]:
         picked = tuple(v.strip() for v in text.split(",") if v.strip())
@@ -342,18 +344,26 @@ def _cmd_bench_solver(args: argparse.Namespace) -> int:
             raise ConfigError(f"{flag}: unknown value(s) {unknown}; choose from {list(allowed)}")
         return picked
 
-    backends = choice("--backends", args.backends, BACKENDS)
+    backends = tuple(v.strip() for v in args.backends.split(",") if v.strip())
+    if not backends:
+        raise ConfigError("--backends: name at least one back-end")
+    for backend in backends:
+        try:
+            mpc_for(backend)
+        except ValueError as exc:
+            raise ConfigError(f"--backends: {exc}") from None
     models = tuple(MODELS) if args.models is None else choice("--models", args.models, MODELS)
     if args.knode is not None and not Path(args.knode).is_file():
         raise ConfigError(f"--knode: no such file: {args.knode}")
     rows = run(
         args.json, duration_s=args.duration, backends=backends, models=models, knode_path=args.knode
     )
-    print(f"{'model':<12} {'backend':<7} {'median':>8} {'p99':>8} {'max':>8} {'RMSE':>7} {'fb':>4}")
+    w = max([7, *(len(r["backend"]) for r in rows)])
+    print(f"{'model':<12} {'backend':<{w}} {'median':>9} {'p99':>9} {'max':>9} {'RMSE m':>7} fb")
     for r in rows:
         print(
-            f"{r['model']:<12} {r['backend']:<7} {r['median_ms']:>7.2f}m {r['p99_ms']:>7.2f}m "
-            f"{r['max_ms']:>7.2f}m {r['rmse_m']:>7.3f} {r['fallbacks']:>4}"
+            f"{r['model']:<12} {r['backend']:<{w}} {r['median_ms']:>6.2f} ms {r['p99_ms']:>6.2f} ms"
+            f" {r['max_ms']:>6.2f} ms {r['rmse_m']:>7.4f} {r['fallbacks']:>2}"
         )
     return 0
 

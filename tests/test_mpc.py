@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -254,7 +255,10 @@ def test_config_is_frozen():
     "argv, message",
     [
         (["--models", "knode64"], "--models: unknown value(s) ['knode64']"),
-        (["--backends", "acados"], "--backends: unknown value(s) ['acados']"),
+        (["--backends", "acados"], "--backends: unknown back-end 'acados'"),
+        (["--backends", "sqp:rti_iterations=0"], "rti_iterations"),
+        (["--backends", "sqp:no_such_field=3"], "'no_such_field=3' is not field=value"),
+        (["--backends", "ipopt:ipopt_tol=1e-"], "cannot read the value of 'ipopt_tol=1e-'"),
         (["--knode", "no/such/model.json"], "--knode: no such file"),
     ],
 )
@@ -263,3 +267,47 @@ def test_bench_solver_rejects_bad_options_before_flying(argv, message, capsys):
 
     assert main(["bench", "solver", *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_bench_backend_variant_is_the_config_with_those_fields_changed():
+    """``sqp:rti_iterations=3`` is full_sqp with three QPs per step, nothing else changed."""
+    from bench.solver import mpc_for
+    from groundstation.control.mpc import load_mpc_config
+
+    assert mpc_for("sqp") == "full_sqp"
+    got = mpc_for("sqp:rti_iterations=3:rti_step_tol=1e-6")
+    assert (got.rti_iterations, got.rti_step_tol) == (3, 1e-6)
+    want = dataclasses.replace(load_mpc_config("full_sqp"), rti_iterations=3, rti_step_tol=1e-6)
+    assert got == want
+    assert mpc_for("ipopt:ipopt_tol=1e-10").ipopt_tol == 1e-10
+
+
+def test_solver_flights_reference_rows_are_checked(tmp_path):
+    """--reference reuses IPOPT rows only when every flight is there and the IPOPT config is
+    the one on disk; otherwise it stops with a message naming the problem."""
+    from bench import solver_flights as sf
+
+    def row(scenario, trajectory, digest):
+        return {
+            "controller": "l1_knode_mpc_int",
+            "backend": "ipopt",
+            "scenario": scenario,
+            "trajectory": trajectory,
+            "duration_s": 15.0,
+            "rmse_m": 0.01,
+            "mpc_config_sha256": digest,
+        }
+
+    digest = sf.config_digest("ipopt")
+    flights = [(s, t) for s in sf.SCENARIOS for t in sf.TRAJECTORIES]
+    path = tmp_path / "ref.json"
+    path.write_text(json.dumps({"rows": [row(s, t, digest) for s, t in flights]}))
+    assert len(sf.reference_rows(str(path), "l1_knode_mpc_int", 15.0)) == len(flights)
+    path.write_text(json.dumps({"rows": [row(s, t, digest) for s, t in flights[1:]]}))
+    with pytest.raises(
+        SystemExit, match=f"no IPOPT row of l1_knode_mpc_int for {'/'.join(flights[0])}"
+    ):
+        sf.reference_rows(str(path), "l1_knode_mpc_int", 15.0)
+    path.write_text(json.dumps({"rows": [row(s, t, "0" * 64) for s, t in flights]}))
+    with pytest.raises(SystemExit, match="flown with another IPOPT config"):
+        sf.reference_rows(str(path), "l1_knode_mpc_int", 15.0)

@@ -32,7 +32,7 @@ from pydantic.dataclasses import dataclass as config_dataclass
 from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
 from firmware_sim.state import INPUT_DIM, STATE_DIM
 from groundstation.control.l1 import Z_ROWS, L1Adaptive, L1State, load_l1_config
-from groundstation.control.mpc import FullStateMpc, MpcSolution, load_mpc_config
+from groundstation.control.mpc import FullStateMpc, MpcConfig, MpcSolution, load_mpc_config
 from groundstation.models.knode import KnodeModel, hover_thrust_N, residual_numpy
 from groundstation.models.nominal import NominalParams
 from groundstation.reference import Trajectory, reference_horizon
@@ -249,14 +249,15 @@ def build_controller(
     knode: KnodeModel | None = None,
     *,
     seed: int = 0,
-    mpc: str | Path | None = None,
+    mpc: str | Path | MpcConfig | None = None,
     online_synchronous: bool = True,
     mpc_budget_s: float | None = None,
 ) -> KnodeL1MpcController:
     """Build a controller from its config; ``knode`` is needed for the learned models.
 
-    ``mpc`` overrides the controller's MPC config (e.g. ``"full_ipopt"`` for the reference
-    back-end); ``seed`` seeds what is random in the controller (online learning).
+    ``mpc`` overrides the controller's MPC config (a name such as ``"full_ipopt"`` for the
+    reference back-end, a path, or an :class:`MpcConfig`); ``seed`` seeds what is random in
+    the controller (online learning).
     ``online_synchronous``: the online learner trains inside the step when a window completes
     (in-process simulation, as the authors' simulator paused for each model); pass False for a
     realtime loop, where it trains in a background thread.
@@ -266,7 +267,10 @@ def build_controller(
     if not isinstance(config, ControllerConfig):
         config = load_controller_config(config)
     nominal = load_nominal(config.nominal)
-    mpc_config = load_mpc_config(mpc if mpc is not None else config.mpc)
+    if isinstance(mpc, MpcConfig):
+        mpc_config = mpc
+    else:
+        mpc_config = load_mpc_config(mpc if mpc is not None else config.mpc)
     if mpc_budget_s is not None:
         mpc_config = dataclasses.replace(mpc_config, budget_s=mpc_budget_s)
 
