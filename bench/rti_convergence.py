@@ -7,7 +7,7 @@ Flies a Case 2 circle (3 m, 1 m/s) with the IPOPT reference back-end, keeps ever
 ``--every``-th MPC problem with IPOPT's optimum, and then, for each kept problem and for
 four variants of its parameters (the KNODE-32 network on or off, σ̂ as estimated or zero),
 re-solves it with IPOPT and runs RTI steps (``--mpc``: ``full_rti``, one Gauss–Newton QP
-per step, or ``full_sqp``, two QPs with the Lagrangian Hessian) started at that optimum
+per step, or ``full_sqp``, four QPs with the Lagrangian Hessian) started at that optimum
 with the inputs perturbed by 1e-6 (relative). A locally convergent iteration returns to the
 optimum; the report is the largest input error after 5, 10 and 20 steps, scaled by each
 input's range. (IPOPT's optimum is always a fixed point: a KKT point of the same problem;
