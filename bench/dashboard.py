@@ -23,7 +23,12 @@ Two latencies per step: ``compute`` (wake-up to step done: solve + frame + push)
 ``tick`` (scheduled tick to step done: adds the sleep's overshoot and any wait for the
 GIL held by the render or viser threads, the cost a thread-based GUI can impose).
 
-    .venv/bin/python -m bench.dashboard [--duration 30] [--json PATH]
+    .venv/bin/python -m bench.dashboard [--duration 30] [--alternate ROUNDS] [--json PATH]
+
+``--alternate ROUNDS`` runs only cases 1, 2 and 4 (none, dashboard, browser), interleaved:
+ROUNDS rounds of all three, each compared with its own round's ``none``, and reports the
+median and range of those ratios. On a shared machine one pass of each case is a noisy
+judge (the browser case gave +2 % and +11 % in two runs of the same code).
 
 Writes ``bench/results/dashboard_<date>.json`` unless ``--json`` says otherwise.
 """
@@ -288,24 +293,90 @@ def run_with_browser(
     return row
 
 
+def run_with_dashboard(loop: Loop, duration_s: float) -> dict:
+    with Dashboard(port=0) as dash:
+        dash.set_reference_path(loop.reference_path())
+        dash.set_controllers(["mpc"])
+        return run_loop(loop, dash, duration_s) | dashboard_stats(dash)
+
+
+def alternate(loop: Loop, rounds: int, duration_s: float) -> dict:
+    """``rounds`` rounds of none, dashboard, browser (same CPUs), in that order each round,
+    so that the machine's drift over minutes hits every configuration alike. Each
+    configuration's tick-latency median is compared with the same round's ``none``; the
+    result is the median and range of those per-round ratios."""
+    runs: dict[str, list[dict]] = {"none": [], "dashboard": [], "browser": []}
+    for k in range(rounds):
+        print(
+            f"round {k + 1}/{rounds}: none, dashboard, browser, {duration_s:.0f} s each …",
+            flush=True,
+        )
+        runs["none"].append(run_loop(loop, None, duration_s))
+        runs["dashboard"].append(run_with_dashboard(loop, duration_s))
+        runs["browser"].append(run_with_browser(loop, duration_s, 0))
+    summary: dict[str, dict] = {}
+    for name in ("dashboard", "browser"):
+        ratios = [
+            r["tick_median_ms"] / base["tick_median_ms"]
+            for r, base in zip(runs[name], runs["none"], strict=True)
+        ]
+        summary[name] = {
+            "tick_median_ratio_median": float(np.median(ratios)),
+            "tick_median_ratio_min": float(np.min(ratios)),
+            "tick_median_ratio_max": float(np.max(ratios)),
+            "tick_median_ratios": ratios,
+            "overruns": [r["overruns"] for r in runs[name]],
+        }
+        print(
+            f"{name}: median tick latency {100 * (np.median(ratios) - 1):+.1f} % over"
+            f" {rounds} rounds (range {100 * (min(ratios) - 1):+.1f} to"
+            f" {100 * (max(ratios) - 1):+.1f} %; goal < 10 %); ticks > 10 ms per round:"
+            f" {summary[name]['overruns']} (none: {[r['overruns'] for r in runs['none']]})"
+        )
+    return {"runs": runs, "summary": summary}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per configuration")
+    ap.add_argument(
+        "--alternate",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="instead: ROUNDS rounds of none / dashboard / browser, compared within each round",
+    )
     ap.add_argument("--json", help="output file (default bench/results/dashboard_<date>.json)")
     args = ap.parse_args()
+    if args.alternate < 0:
+        raise SystemExit("--alternate: give a number of rounds ≥ 1 (0: the usual sequence)")
 
     loop = Loop()
     run_loop(loop, None, 1.0)  # warm up: caches, first solves
+    today = dt.date.today().isoformat()
+    out = Path(args.json) if args.json else Path("bench/results") / f"dashboard_{today}.json"
+    meta = {
+        "date": today,
+        "command": "python -m bench.dashboard " + f"--duration {args.duration:g}",
+        "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores (shared)",
+        "period_s": PERIOD_S,
+        "duration_s_each": args.duration,
+        "mpc": "AccelMpc accel_rti, nominal",
+    }
+    if args.alternate:
+        meta["command"] += f" --alternate {args.alternate}"
+        result = alternate(loop, args.alternate, args.duration)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"meta": meta} | result, indent=2) + "\n")
+        print(f"wrote {out}")
+        return
     rows: dict[str, dict] = {}
 
     print(f"none: {args.duration:.0f} s …", flush=True)
     rows["none"] = run_loop(loop, None, args.duration)
 
     print(f"dashboard (no browser): {args.duration:.0f} s …", flush=True)
-    with Dashboard(port=0) as dash:
-        dash.set_reference_path(loop.reference_path())
-        dash.set_controllers(["mpc"])
-        rows["dashboard"] = run_loop(loop, dash, args.duration) | dashboard_stats(dash)
+    rows["dashboard"] = run_with_dashboard(loop, args.duration)
 
     print(f"dashboard + websocket client (no rendering): {args.duration:.0f} s …", flush=True)
     rows["ws client"] = run_with_ws_client(loop, args.duration)
@@ -367,17 +438,7 @@ def main() -> None:
             )
         print(line)
 
-    today = dt.date.today().isoformat()
-    out = Path(args.json) if args.json else Path("bench/results") / f"dashboard_{today}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "date": today,
-        "command": "python -m bench.dashboard " + f"--duration {args.duration:g}",
-        "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores (shared)",
-        "period_s": PERIOD_S,
-        "duration_s_each": args.duration,
-        "mpc": "AccelMpc accel_rti, nominal",
-    }
     out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     print(f"wrote {out}")
 
