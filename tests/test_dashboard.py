@@ -292,6 +292,32 @@ def test_push_from_a_1khz_thread_never_blocks_and_history_stays_bounded():
     assert not dash.running
 
 
+def test_push_later_builds_frames_in_the_render_thread_and_contains_bad_builders(dashboard):
+    """push_later hands the render thread a builder: its frames reach the history in order,
+    built off the caller's thread; None draws nothing and is not an error; a builder that
+    raises is counted as rejected and shown, and later frames still come."""
+    threads = set()
+
+    def build(t_s):
+        threads.add(threading.current_thread().name)
+        if t_s == 0.02:
+            return None
+        if t_s == 0.03:
+            raise ValueError("bad builder input")
+        return make_frame(t_s)
+
+    for k in range(6):
+        dashboard.push_later(build, 0.01 * k)
+    assert wait_for(lambda: dashboard.stats.last_rendered_t_s == pytest.approx(0.05))
+    stats = dashboard.stats
+    assert stats.frames_pushed == 6 and stats.frames_rejected == 1
+    assert stats.render_errors == 1 and "bad builder input" in stats.last_error
+    np.testing.assert_allclose(dashboard._history.window().t_s, [0.0, 0.01, 0.04, 0.05])
+    assert threads == {"dashboard-render"}
+    with pytest.raises(TypeError, match="push_later\\(\\) takes a callable"):
+        dashboard.push_later(make_frame(0.1))
+
+
 def test_every_button_reaches_the_callback(dashboard):
     for name in COMMANDS:
         if name != "switch_controller":

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
+import pytest
 
 from firmware_sim.emulator import load_emulator_config
 from groundstation.dashboard.station import StationDashboard, frame_from_step
@@ -57,3 +59,26 @@ def test_buttons_queue_station_commands_and_switch_only_at_hover():
     assert dash.pop_command() == "resume"
     dash.dashboard.dispatch("emergency_land")
     assert dash.pop_command() == "land"
+
+
+def test_on_step_hands_the_render_thread_frames_with_the_mocap_rate():
+    """The station sink defers each frame to the render thread (push_later) and measures the
+    pose rate over the last second: 100 Hz while two or more of its poses are under a second
+    old, 0 once none is."""
+    station = _station("l1_mpc")
+    dash = StationDashboard(station, port=0)  # not started: frames wait in the inbox
+    q = np.array([1.0, 0, 0, 0])
+    for k in range(300):
+        t = 0.01 * k
+        pose = PoseSample(t, np.zeros(3), q) if k < 200 else None  # poses stop at 2 s
+        inp = StationInputs(t, pose)
+        dash.on_step(inp, station.step(inp))
+    inbox = list(dash.dashboard._inbox)
+    assert len(inbox) == 300 and all(callable(build) for build, _ in inbox)
+    frames = [build(*args) for build, args in inbox]
+    rates = np.array([f.mocap_rate_hz for f in frames])
+    assert math.isnan(rates[0])  # one pose: no rate yet
+    np.testing.assert_allclose(rates[100:200], 100.0, rtol=1e-9)
+    assert rates[250] == pytest.approx(100.0, rel=1e-9)  # 49 poses of the last second
+    assert rates[298] == rates[299] == 0.0  # one, then no pose in the last second
+    np.testing.assert_array_equal(frames[150].p_m, np.zeros(3))

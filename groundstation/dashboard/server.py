@@ -181,7 +181,8 @@ class Dashboard:
         self._label = label
 
         # The push path: a bounded deque (append/popleft are atomic) and a counter.
-        self._inbox: deque[DashboardFrame] = deque(maxlen=int(inbox_frames))
+        # Frames, or (builder, args) from push_later.
+        self._inbox: deque = deque(maxlen=int(inbox_frames))
         self._push_counter = itertools.count(1)
         self._n_pushed = 0
         self._n_consumed = 0
@@ -277,6 +278,18 @@ class Dashboard:
         if not isinstance(frame, DashboardFrame):
             raise TypeError(f"push() takes a DashboardFrame, got {type(frame).__name__}")
         self._inbox.append(frame)
+        self._n_pushed = next(self._push_counter)
+
+    def push_later(self, build: Callable[..., DashboardFrame | None], *args) -> None:
+        """Like :meth:`push`, but the render thread builds the frame: ``build(*args)``
+        returns it, or None for nothing to draw. The caller pays one append; the frame's
+        construction and checks run beside the loop, not in its step (building a
+        :class:`DashboardFrame` in a 100 Hz loop cost it about 0.1 ms a step on this
+        machine: ``bench/dashboard.py``). ``args`` must not be changed afterwards. A builder
+        that raises counts as a rejected frame and is shown as a render error."""
+        if not callable(build):
+            raise TypeError(f"push_later() takes a callable, got {type(build).__name__}")
+        self._inbox.append((build, args))
         self._n_pushed = next(self._push_counter)
 
     def set_reference_path(self, points_m: np.ndarray) -> None:
@@ -590,14 +603,17 @@ class Dashboard:
         n = 0
         while True:
             try:
-                frame = self._inbox.popleft()
+                item = self._inbox.popleft()
             except IndexError:
                 return n
             self._n_consumed += 1
             try:
+                frame = item if isinstance(item, DashboardFrame) else item[0](*item[1])
+                if frame is None:
+                    continue
                 self._history.append(frame)
                 n += 1
-            except ValueError as exc:
+            except Exception as exc:  # a bad frame or builder: count it, keep rendering
                 self._n_rejected += 1
                 self._record_error(exc)
 

@@ -1,8 +1,9 @@
 """The dashboard attached to the ground station: step records → frames, buttons → commands.
 
 :class:`StationDashboard` is a sink of the station loop (``on_step``), called in the control
-thread: it builds one :class:`~groundstation.dashboard.frame.DashboardFrame` and pushes it
-(non-blocking). Buttons run in viser's worker thread and only *queue* commands; the control
+thread: it hands the step's (frozen) records to the dashboard, whose render thread builds the
+:class:`~groundstation.dashboard.frame.DashboardFrame` (``Dashboard.push_later``), so the
+step pays one append. Buttons run in viser's worker thread and only *queue* commands; the control
 thread takes them with :meth:`StationDashboard.pop_command` before its next step, so no
 control step ever waits for the GUI. Buttons map to the station's commands:
 
@@ -86,7 +87,8 @@ class StationDashboard:
         self._commands: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._pending_controller = None
         self._lock = threading.Lock()
-        self._arrivals: deque[float] = deque(maxlen=200)
+        self._arrivals: deque[float] = deque()  # pose arrival times of the last second
+        self._n_arrivals = 0
         self._fallbacks = {"shifted": 0, "hover": 0}
         self._path_sent = False
 
@@ -116,17 +118,20 @@ class StationDashboard:
             t = np.linspace(0.0, st.mission.end_s, 600)
             self.dashboard.set_reference_path(st.mission.sample(t)[0])
             self._path_sent = True
+        window = self._arrivals
         if inp.pose is not None:
-            self._arrivals.append(inp.t_s)
+            window.append(inp.t_s)
+            self._n_arrivals += 1
+        while window and window[0] <= inp.t_s - 1.0:
+            window.popleft()
         rate = math.nan
-        if len(self._arrivals) > 1:
-            window = [t for t in self._arrivals if t > inp.t_s - 1.0]
+        if self._n_arrivals > 1:
             rate = (len(window) - 1) / max(window[-1] - window[0], 1e-9) if len(window) > 1 else 0.0
         if rec.command is not None and rec.command.fallback in self._fallbacks:
             self._fallbacks[rec.command.fallback] += 1
-        frame = frame_from_step(rec, inp, timing, rate, dict(self._fallbacks), st.controller.name)
-        if frame is not None:
-            self.dashboard.push(frame)
+        self.dashboard.push_later(
+            frame_from_step, rec, inp, timing, rate, dict(self._fallbacks), st.controller.name
+        )
 
     def pop_command(self) -> str | None:
         """The next queued station command (called by the loop before each step)."""
