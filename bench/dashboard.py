@@ -2,9 +2,11 @@
 
 Each step is what the station does per control period: one acceleration-MPC solve
 (``AccelMpc`` with ``accel_rti``, nominal model) on a double-integrator vehicle following
-the 1 m / 0.4 m/s circle under a constant side disturbance, then, with a dashboard, building
-a :class:`DashboardFrame` and ``push(frame)``. The loop is paced by absolute deadlines.
-Configurations, ``--duration`` seconds each, in this order:
+the 1 m / 0.4 m/s circle under a constant side disturbance, then, with a dashboard, handing
+it the step's values with ``push_later``: its render thread builds the
+:class:`DashboardFrame`, as for the station. (Building the frame in the loop, with ``push``,
+cost 17–27 % of this loop's tick latency: 2026-12-15, four interleaved 15 s rounds, one-off.) The
+loop is paced by absolute deadlines. Configurations, ``--duration`` seconds each, in this order:
 
 1. ``none``: no dashboard;
 2. ``dashboard``: the dashboard running (render thread at 10 Hz, viser server), no client;
@@ -84,6 +86,32 @@ def tilt_quaternion(accel_mps2: np.ndarray) -> np.ndarray:
     return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis / s])
 
 
+def bench_frame(t_s, p_m, v_mps, a_mps2, p_ref_m, v_ref_mps, solve_time_s, latency_s):
+    """The dashboard frame of one bench step (built by the dashboard's render thread)."""
+    return DashboardFrame(
+        t_s=t_s,
+        p_m=p_m,
+        v_mps=v_mps,
+        q_wxyz=tilt_quaternion(a_mps2),
+        p_ref_m=p_ref_m,
+        v_ref_mps=v_ref_mps,
+        sigma_hat={"σ̂ (m/s², world)": DISTURBANCE_MPS2},
+        u_l1_mps2=np.zeros(3),
+        accel_cmd_mps2=a_mps2,
+        solve_time_s=solve_time_s,
+        loop_latency_s=latency_s,
+        mocap_rate_hz=100.0,
+        mocap_age_s=0.005,
+        heartbeats_seen=int(t_s) + 1,
+        packet_loss_frac=0.0,
+        armed=True,
+        mode="OFFBOARD",
+        controller="mpc",
+        fallback_counts={"shifted": 0, "hover": 0},
+        mocap_marker_p_m=p_m,
+    )
+
+
 class Loop:
     """The vehicle, the reference and the MPC; ``step`` is one control period."""
 
@@ -113,29 +141,17 @@ class Loop:
         )
         a = sol.u0
         if dash is not None:
-            dash.push(
-                DashboardFrame(
-                    t_s=self.t_s,
-                    p_m=self.p,
-                    v_mps=self.v,
-                    q_wxyz=tilt_quaternion(a),
-                    p_ref_m=ref.position_m[0],
-                    v_ref_mps=ref.velocity_mps[0],
-                    sigma_hat={"σ̂ (m/s², world)": DISTURBANCE_MPS2},
-                    u_l1_mps2=np.zeros(3),
-                    accel_cmd_mps2=a,
-                    solve_time_s=sol.solve_time_s,
-                    loop_latency_s=self.last_latency_s,
-                    mocap_rate_hz=100.0,
-                    mocap_age_s=0.005,
-                    heartbeats_seen=int(self.t_s) + 1,
-                    packet_loss_frac=0.0,
-                    armed=True,
-                    mode="OFFBOARD",
-                    controller="mpc",
-                    fallback_counts={"shifted": 0, "hover": 0},
-                    mocap_marker_p_m=self.p,
-                )
+            # As the station does: the render thread builds and checks the frame.
+            dash.push_later(
+                bench_frame,
+                self.t_s,
+                self.p,
+                self.v,
+                a,
+                ref.position_m[0],
+                ref.velocity_mps[0],
+                sol.solve_time_s,
+                self.last_latency_s,
             )
         total = a + DISTURBANCE_MPS2  # exact double integrator over one period
         self.p = self.p + PERIOD_S * self.v + 0.5 * PERIOD_S**2 * total
