@@ -92,7 +92,12 @@ def reference_rows(path: str, controller: str, duration_s: float) -> list[dict]:
     if missing:
         raise SystemExit(f"{path}: no IPOPT row of {controller} for {', '.join(missing)}")
     commits = sorted({r.get("git_commit", "unrecorded") for r in found.values()})
-    print(f"IPOPT rows from {path} (commit {', '.join(commits)})", flush=True)
+    unchecked = any("mpc_config_sha256" not in r for r in found.values())
+    print(
+        f"IPOPT rows from {path} (commit {', '.join(commits)})"
+        + ("; some rows record no config digest, so their config was not checked" * unchecked),
+        flush=True,
+    )
     return list(found.values())
 
 

@@ -51,6 +51,7 @@ N = 20, per step: daqp 1.6 ms, hpipm 2.3, osqp 3.0, qrqp 4.1):
 from __future__ import annotations
 
 import hashlib
+import itertools
 from collections.abc import Callable
 from typing import Any
 
@@ -356,11 +357,17 @@ class RtiBackend:
         self.n_backup_used = 0
         half_range = 0.5 * (ocp.u_ub - ocp.u_lb)
         self._u_scale = np.where(np.isfinite(half_range), half_range, 1.0)
-        self.last_u0_steps: list[float] = []
-        """Per QP of the last step: its change of the first input, max over the inputs of
-        ``|Δu_0|`` / half range (how far the step was from converged)."""
+        self._u0_iterates: list[np.ndarray] = []  # the last step's u_0 before and after each QP
         if backup != "none" and backup != config.qp_solver:
             self.backup_qp = _SparseQp(ocp, backup, lin_map, hlin_map)
+
+    @property
+    def last_u0_steps(self) -> list[float]:
+        """Per QP of the last step: its change of the first input, max over the inputs of
+        ``|Δu_0|`` / half range (how far the step was from converged). Derived on demand, so
+        the control step only keeps references."""
+        pairs = itertools.pairwise(self._u0_iterates)
+        return [float(np.max(np.abs(b - a) / self._u_scale)) for a, b in pairs]
 
     def solve(
         self,
@@ -378,7 +385,7 @@ class RtiBackend:
         Xr, Ur = x_ref.T, u_ref.T
         done = 0
         status = "completed"  # all configured iterations done (the normal RTI case)
-        self.last_u0_steps = []
+        self._u0_iterates = [Ub[:, 0]]
         for _ in range(self.iterations):
             # Our own deadline check: never start another QP once the budget is spent.
             if done and clock() >= deadline:
@@ -393,11 +400,11 @@ class RtiBackend:
                 qp_status = f"{qp_status}; backup: {backup_status}"
             done += 1
             step = float(np.max(np.abs(Un - Ub)))
-            self.last_u0_steps.append(float(np.max(np.abs(Un[:, 0] - Ub[:, 0]) / self._u_scale)))
             if self.damping < 1.0:
                 Xn = Xb + self.damping * (Xn - Xb)
                 Un = Ub + self.damping * (Un - Ub)
             Xb, Ub = Xn, Un
+            self._u0_iterates.append(Ub[:, 0])  # a view: each QP returns new arrays
             if not ok:
                 return BackendResult(Xb.T, Ub.T, False, f"qp failed: {qp_status}", done)
             if step <= self.step_tol:
