@@ -40,8 +40,8 @@ def capture(duration_s: float, every: int, knode: str | None) -> tuple[object, l
     backend = ctrl.mpc._core.backend
     solve, kept, count = backend.solve, [], [0]
 
-    def recording_solve(x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock):
-        r = solve(x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock)
+    def recording_solve(x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock, **kw):
+        r = solve(x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock, **kw)
         if count[0] % every == 0:
             kept.append({"x0": x0.copy(), "x_ref": x_ref.copy(), "u_ref": u_ref.copy()})
             kept[-1].update(params=params.copy(), x_guess=x_guess.copy(), u_guess=u_guess.copy())
@@ -108,8 +108,10 @@ def main() -> int:
             X = opt.x_traj.copy()
             U = opt.u_traj * (1.0 + 1e-6 * rng.normal(size=opt.u_traj.shape))
             err = []
-            for _ in range(20):
-                r = rti.solve(*args_, X, U, far, time.perf_counter)
+            for i in range(20):
+                # From the second step on the warm start is the previous plan, unshifted.
+                shift = None if i == 0 else 0.0
+                r = rti.solve(*args_, X, U, far, time.perf_counter, shift_stages=shift)
                 X, U = r.x_traj, r.u_traj
                 err.append(float(np.max(np.abs(U - opt.u_traj) / U_RANGE)))
             rows.append(

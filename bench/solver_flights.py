@@ -77,7 +77,13 @@ def fly_backend(
     }
 
 
-def reference_rows(path: str, controller: str, duration_s: float) -> list[dict]:
+def reference_rows(
+    path: str,
+    controller: str,
+    duration_s: float,
+    scenarios: tuple[str, ...] = SCENARIOS,
+    trajectories: tuple[str, ...] = TRAJECTORIES,
+) -> list[dict]:
     """The IPOPT rows of an earlier run, one per flight of this bench, checked."""
     rows = [r for r in json.loads(Path(path).read_text())["rows"] if r["backend"] == "ipopt"]
     digest = config_digest("ipopt")
@@ -87,8 +93,9 @@ def reference_rows(path: str, controller: str, duration_s: float) -> list[dict]:
             continue
         if r.get("mpc_config_sha256", digest) != digest:
             raise SystemExit(f"{path}: its IPOPT rows were flown with another IPOPT config")
-        found[(r["scenario"], r["trajectory"])] = r
-    missing = [f"{s}/{t}" for s in SCENARIOS for t in TRAJECTORIES if (s, t) not in found]
+        if r["scenario"] in scenarios and r["trajectory"] in trajectories:
+            found[(r["scenario"], r["trajectory"])] = r
+    missing = [f"{s}/{t}" for s in scenarios for t in trajectories if (s, t) not in found]
     if missing:
         raise SystemExit(f"{path}: no IPOPT row of {controller} for {', '.join(missing)}")
     commits = sorted({r.get("git_commit", "unrecorded") for r in found.values()})
@@ -99,6 +106,20 @@ def reference_rows(path: str, controller: str, duration_s: float) -> list[dict]:
         flush=True,
     )
     return list(found.values())
+
+
+def check_flights(scenarios: tuple[str, ...], trajectories: tuple[str, ...]) -> None:
+    """Exit with a message naming the first scenario or trajectory that does not exist."""
+    from firmware_sim.config import ConfigError, find_config
+
+    if not scenarios or not trajectories:
+        raise SystemExit("--scenarios and --trajectories need at least one name each")
+    for kind, names in (("scenarios", scenarios), ("trajectories", trajectories)):
+        for name in names:
+            try:
+                find_config(name, kind)
+            except ConfigError as exc:
+                raise SystemExit(str(exc)) from None
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -129,11 +150,20 @@ def main() -> int:
         default=",".join(BACKENDS),
         help="ipopt, rti, sqp, or e.g. sqp:rti_iterations=3",
     )
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated")
+    ap.add_argument(
+        "--trajectories",
+        default=",".join(TRAJECTORIES),
+        help="comma-separated; another set than the default checks a choice on fresh flights",
+    )
     ap.add_argument("--reference", help="take the IPOPT rows from this earlier JSON")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the rows and the summary here")
     args = ap.parse_args()
     backends = [b for b in args.backends.split(",") if b]
+    scenarios = tuple(s for s in args.scenarios.split(",") if s)
+    trajectories = tuple(t for t in args.trajectories.split(",") if t)
+    check_flights(scenarios, trajectories)
     for b in backends:
         try:
             mpc_for(b)  # a typo fails now, not after the first flights
@@ -141,14 +171,16 @@ def main() -> int:
             raise SystemExit(str(exc)) from None
     rows = []
     if args.reference:
-        rows = reference_rows(args.reference, args.controller, args.duration)
+        rows = reference_rows(
+            args.reference, args.controller, args.duration, scenarios, trajectories
+        )
         backends = [b for b in backends if b != "ipopt"]
     elif "ipopt" not in backends:
         raise SystemExit("the ratios need IPOPT: include it in --backends or give --reference")
     tasks = [
         (args.controller, b, s, t, args.duration)
-        for s in SCENARIOS
-        for t in TRAJECTORIES
+        for s in scenarios
+        for t in trajectories
         for b in backends
     ]
     with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:

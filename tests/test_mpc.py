@@ -311,3 +311,44 @@ def test_solver_flights_reference_rows_are_checked(tmp_path):
     path.write_text(json.dumps({"rows": [row(s, t, "0" * 64) for s, t in flights]}))
     with pytest.raises(SystemExit, match="flown with another IPOPT config"):
         sf.reference_rows(str(path), "l1_knode_mpc_int", 15.0)
+
+
+def test_solver_flights_takes_other_flights_and_checks_their_names(tmp_path):
+    """--scenarios/--trajectories pick another flight set (e.g. held-out flights): reference
+    rows are matched to that set, and an unknown name stops with the available ones."""
+    from bench import solver_flights as sf
+
+    rows = [
+        {
+            "controller": "l1_knode_mpc_int",
+            "backend": "ipopt",
+            "scenario": s,
+            "trajectory": t,
+            "duration_s": 15.0,
+            "rmse_m": 0.01,
+            "mpc_config_sha256": sf.config_digest("ipopt"),
+        }
+        for s in ("case2", "case3")
+        for t in ("circle_3m_2mps", "circle_6m_1mps")
+    ]
+    path = tmp_path / "ref.json"
+    path.write_text(json.dumps({"rows": rows}))
+    got = sf.reference_rows(str(path), "l1_knode_mpc_int", 15.0, ("case3",), ("circle_6m_1mps",))
+    assert [(r["scenario"], r["trajectory"]) for r in got] == [("case3", "circle_6m_1mps")]
+    sf.check_flights(("case3",), ("circle_6m_1mps",))
+    with pytest.raises(SystemExit, match=r"no trajectories config named 'circle_9m'.*available"):
+        sf.check_flights(("case2",), ("circle_9m",))
+
+
+def test_solver_shadow_compares_like_with_like():
+    """The shadow bench's IPOPT twin, given the same problems and the same warm starts as an
+    IPOPT back-end flying, finds the same first inputs (error 0); the nominal RTI is close to
+    it but not equal."""
+    from bench.solver_shadow import shadow_flight
+
+    same = shadow_flight("mpc", "ipopt", "case2", "circle_3m_1mps", 0.2, 1)
+    assert same["compared_steps"] == 10 and same["twin_failures"] == 0
+    assert same["u0_error_max"] == 0.0
+    rti = shadow_flight("mpc", "rti", "case2", "circle_3m_1mps", 0.2, 2)
+    assert rti["compared_steps"] == 5
+    assert 0.0 < rti["u0_error_median"] < 0.05

@@ -352,10 +352,14 @@ def test_sqp_with_the_lagrangian_hessian_converges_quadratically_to_ipopt():
     assert worst["gauss_newton"][5] > 1e-4, worst
 
 
-def test_lagrangian_riccati_shortcut_matches_the_condensed_qp():
+@pytest.mark.parametrize("cheap", [False, True])
+def test_lagrangian_riccati_shortcut_matches_the_condensed_qp(cheap):
     """With the Lagrangian Hessian, the Riccati shortcut (stage blocks L_k in the recursion)
     and the condensed daqp QP (L_k condensed by hand) give the same plan, to 1e-9 of the
-    input range, including when the Hessian had to be projected to keep the QP convex."""
+    input range, including when the Hessian had to be projected to keep the QP convex;
+    ``cheap``: also with the adjoint-corrected later QPs (a gradient term in both paths) and
+    part of the Hessian per step."""
+    extra = dict(rti_jacobians="first_qp", rti_hessian_stages=3) if cheap else {}
     layout = KnodeLayout(hidden=4)
     kw = dict(theta=random_theta(layout), d_hat=np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
     mpcs = {
@@ -366,6 +370,7 @@ def test_lagrangian_riccati_shortcut_matches_the_condensed_qp():
                 rti_condensing="numpy",
                 rti_unconstrained_first=first,
                 rti_iterations=3,
+                **extra,
             ),
             NOMINAL,
             layout,
@@ -382,13 +387,14 @@ def test_lagrangian_riccati_shortcut_matches_the_condensed_qp():
             sols = {}
             for first, mpc in mpcs.items():
                 mpc.reset()
-                sols[first] = mpc.solve(x0, x_ref, u_ref, **kw)
-                assert sols[first].fallback == "none"
-            np.testing.assert_allclose(
-                sols[True].u_traj / u_range, sols[False].u_traj / u_range, rtol=0, atol=1e-9
-            )
+                # a cold step, then a warm one (which shifts the kept Hessian)
+                sols[first] = [mpc.solve(x0, x_ref, u_ref, **kw) for _ in range(2)]
+                assert all(sol.fallback == "none" for sol in sols[first])
+            for a, b in zip(sols[True], sols[False], strict=True):
+                np.testing.assert_allclose(a.u_traj / u_range, b.u_traj / u_range, atol=1e-9)
     assert qps[0].n_unconstrained > 0  # the shortcut was taken
     assert qps[0].n_projected == qps[1].n_projected > 0  # same decisions, both paths tested
+    assert qps[0].n_adjoint == qps[1].n_adjoint == (24 if cheap else 0)
 
 
 def _with_negative_curvature(qp, bend: bool):
@@ -415,3 +421,148 @@ def test_lagrangian_hessian_needs_the_condensed_numpy_path():
         cfg("rti", rti_hessian="lagrangian", qp_solver="hpipm")
     with pytest.raises(ValidationError, match="numpy condensing"):
         cfg("rti", rti_hessian="lagrangian", rti_condensing="compiled")
+
+
+# --- cheaper SQP steps: part of the Hessian per step, the first QP's Jacobians ------------------
+def _cheap_sqp(**kw) -> FullStateMpc:
+    layout = KnodeLayout(hidden=4)
+    config = dict(
+        rti_hessian="lagrangian", rti_condensing="numpy", rti_hessian_stages=2, rti_iterations=3
+    )
+    return FullStateMpc(cfg("rti", **(config | kw)), NOMINAL, layout, True)
+
+
+def test_partial_hessian_and_first_qp_jacobians_converge_to_ipopt_over_steps():
+    """Steps that re-evaluate 2 of the 8 stages' Hessian blocks and keep the first QP's
+    Jacobians for their later QPs still have IPOPT's optimum as their fixed point: stepped on
+    a fixed problem (the warm start the previous plan, unshifted) from IPOPT's optimum with
+    the inputs perturbed by 1 % of their range, they return to it within IPOPT's own
+    tolerance (1e-5 of the input range) on every fixed problem."""
+    import time
+
+    layout = KnodeLayout(hidden=4)
+    theta, d_hat = random_theta(layout), np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0])
+    ipopt = FullStateMpc(cfg("ipopt"), NOMINAL, layout, True)
+    mpc = _cheap_sqp(rti_jacobians="first_qp")
+    backend, params = mpc._core.backend, mpc._params(theta, d_hat)
+    assert backend.qp.n_fresh == 2
+    u_range = np.array([0.575, 6e-3, 6e-3, 1.5e-3])
+    far = time.perf_counter() + 1e9
+    for x0, x_ref, u_ref in fixed_problems():
+        ipopt.reset()
+        opt = ipopt.solve(x0, x_ref, u_ref, theta=theta, d_hat=d_hat)
+        assert opt.success
+        rng = np.random.default_rng(1)
+        X, U = opt.x_traj.copy(), opt.u_traj + 1e-2 * u_range * rng.normal(size=(8, 4))
+        for step in range(12):
+            shift = None if step == 0 else 0.0
+            r = backend.solve(
+                x0, x_ref, u_ref, params, X, U, far, time.perf_counter, shift_stages=shift
+            )
+            assert r.success, r.status
+            X, U = r.x_traj, r.u_traj
+        np.testing.assert_allclose(U / u_range, opt.u_traj / u_range, rtol=0, atol=1e-5)
+    assert backend.qp.n_adjoint == 3 * 12 * 2  # every later QP kept the first's Jacobians
+
+
+def test_partial_hessian_shifts_the_kept_blocks_and_refreshes_stages_in_turn():
+    """The kept Hessian is last step's, shifted as the warm start was (here by one stage, the
+    last held); the refreshed stages take turns over the horizon; every block is the
+    projection onto the PSD matrices of a block the full sweep computes."""
+    from groundstation.control.rti import _project_psd
+
+    mpc = _cheap_sqp()
+    qp = mpc._core.backend.qp
+    layout = KnodeLayout(hidden=4)
+    params = mpc._params(random_theta(layout), np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+    x0, x_ref, u_ref = fixed_problems()[1]
+    U = np.tile([HOVER_N, 1e-3, -1e-3, 2e-4], (8, 1)).T
+    X = np.tile(x0, (9, 1)).T
+    n, nw = qp.n, qp.nx + qp.nu
+
+    def full_projected():
+        qp._lag()  # the full sweep at the current linearization point
+        blocks = qp.L.reshape(n, nw, nw).copy()
+        _project_psd(blocks)
+        return blocks
+
+    qp.iterate(X, U, x0, x_ref.T, u_ref.T, params, first=True, shift_stages=None)
+    first = qp.L_kept.copy()
+    np.testing.assert_allclose(first, full_projected(), rtol=0, atol=1e-9 * np.abs(first).max())
+    turns = []
+    for _ in range(4):
+        before = qp.L_kept.copy()
+        turn = qp._fresh_turn
+        qp.iterate(X, U, x0, x_ref.T, u_ref.T, params, first=True, shift_stages=1.0)
+        fresh = [(turn + i) % n for i in range(2)]
+        turns += fresh
+        kept = qp.L_kept
+        want = full_projected()
+        for k in range(n):
+            if k in fresh:
+                np.testing.assert_allclose(kept[k], want[k], atol=1e-9 * np.abs(want[k]).max())
+            else:
+                np.testing.assert_array_equal(kept[k], before[min(k + 1, n - 1)])
+        assert np.linalg.eigvalsh(kept).min() >= -1e-9 * np.abs(kept).max()
+    assert sorted(turns) == list(range(n))  # every stage once in four steps of two
+
+
+def test_first_qp_jacobians_keep_a_and_b_and_evaluate_the_dynamics_at_the_new_point():
+    """With ``rti_jacobians = "first_qp"`` a later QP of the step keeps the first QP's A and
+    B, and its F is the dynamics at its own linearization point (what ``every_qp`` gets
+    there too)."""
+    layout = KnodeLayout(hidden=4)
+    params = None
+    qps = {}
+    for jac in ("first_qp", "every_qp"):
+        mpc = _cheap_sqp(rti_jacobians=jac)
+        params = mpc._params(random_theta(layout), np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+        qps[jac] = mpc._core.backend.qp
+    x0, x_ref, u_ref = fixed_problems()[1]
+    U1 = np.tile([HOVER_N, 1e-3, -1e-3, 2e-4], (8, 1)).T
+    X1 = np.tile(x0, (9, 1)).T
+    X2, U2 = X1 + 0.05, U1 * 1.1
+    for qp in qps.values():
+        qp.iterate(X1, U1, x0, x_ref.T, u_ref.T, params, first=True)
+    A1, B1 = qps["first_qp"].A.copy(), qps["first_qp"].B.copy()
+    for qp in qps.values():
+        qp.iterate(X2, U2, x0, x_ref.T, u_ref.T, params, first=False)
+    a, b = qps["first_qp"], qps["every_qp"]
+    np.testing.assert_array_equal(a.A, A1)
+    np.testing.assert_array_equal(a.B, B1)
+    assert np.abs(b.A - A1).max() > 1e-6  # the point moved enough to change the Jacobians
+    np.testing.assert_allclose(a.F, b.F, rtol=1e-12, atol=1e-12)
+
+
+def test_the_mpc_tells_the_backend_how_far_the_warm_start_was_shifted():
+    """None on a cold start (and after a reset), elapsed / dt afterwards."""
+    mpc = _cheap_sqp()
+    backend = mpc._core.backend
+    real, seen = backend.solve, []
+
+    def recording(*args, **kw):
+        seen.append(kw["shift_stages"])
+        return real(*args, **kw)
+
+    backend.solve = recording
+    layout = KnodeLayout(hidden=4)
+    kw = dict(theta=random_theta(layout), d_hat=np.zeros(6))
+    x0, x_ref, u_ref = fixed_problems()[0]
+    mpc.solve(x0, x_ref, u_ref, **kw)
+    mpc.solve(x0, x_ref, u_ref, **kw, elapsed_s=0.02)
+    mpc.solve(x0, x_ref, u_ref, **kw, elapsed_s=0.1)
+    mpc.reset()
+    mpc.solve(x0, x_ref, u_ref, **kw)
+    assert seen[0] is None and seen[3] is None
+    assert seen[1] == pytest.approx(0.4) and seen[2] == pytest.approx(2.0)
+
+
+def test_cheap_sqp_options_are_checked():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="rti_hessian_stages needs rti_hessian"):
+        cfg("rti", rti_hessian_stages=2)
+    with pytest.raises(ValidationError, match="more than the 8 stages"):
+        cfg("rti", rti_hessian="lagrangian", rti_hessian_stages=9)
+    with pytest.raises(ValidationError, match="first_qp' needs rti_hessian = 'lagrangian'"):
+        cfg("rti", rti_jacobians="first_qp")

@@ -72,17 +72,15 @@ def shift_plan(plan: Plan, shift_s: float, dt_s: float) -> Plan:
     if shift_s < 0 or not math.isfinite(shift_s):
         raise ValueError(f"shift must be a finite non-negative time, got {shift_s} s")
     s = shift_s / dt_s
-    whole = math.floor(s)
-    frac = s - whole
-    return Plan(
-        u_traj=_shift_rows(plan.u_traj, whole, frac),
-        x_traj=_shift_rows(plan.x_traj, whole, frac),
-    )
+    return Plan(u_traj=shift_rows(plan.u_traj, s), x_traj=shift_rows(plan.x_traj, s))
 
 
-def _shift_rows(rows: np.ndarray, whole: int, frac: float) -> np.ndarray:
-    """Row ``i`` of the result is row ``i + whole + frac`` of ``rows``, linearly
-    interpolated; rows past the last are the last (``a + frac (b − a)`` gives it exactly)."""
+def shift_rows(rows: np.ndarray, shift: float) -> np.ndarray:
+    """Row ``i`` of the result is row ``i + shift`` of ``rows`` (``shift`` ≥ 0, in rows),
+    linearly interpolated; rows past the last are the last (``a + frac (b − a)`` gives it
+    exactly). Rows may be arrays of any shape."""
+    whole = math.floor(shift)
+    frac = shift - whole
     last = rows.shape[0] - 1
     i0 = np.minimum(np.arange(rows.shape[0]) + whole, last)
     a = rows[i0]

@@ -131,6 +131,20 @@ class MpcConfig:
     per stage onto the positive semidefinite matrices when the QP would not be convex
     (daqp with numpy condensing only). Gauss–Newton alone can be locally divergent when the
     network is curved and the inputs are cheap (``bench/rti_convergence.py``)."""
+    rti_hessian_stages: PositiveInt | None = None
+    """With ``rti_hessian = "lagrangian"``: how many stages' blocks of the Hessian each step
+    evaluates afresh, in turn over the horizon; the others are the previous step's, shifted
+    with the warm start. Every fresh block is projected onto the positive semidefinite
+    matrices, so the kept ones need no second look. None: all stages every step, projected
+    only when the QP would not be convex. The fixed points do not move (only the curvature
+    is older), and the Hessian's backward sweep costs K/N of the full one."""
+    rti_jacobians: Literal["every_qp", "first_qp"] = "every_qp"
+    """Later QPs of a step (``rti_iterations`` > 1): re-linearize at the new point
+    (``every_qp``), or keep the first QP's Jacobians A, B and evaluate only the dynamics and
+    the adjoint ``λᵀ∂F/∂(x, u)`` there, λ the previous QP's multipliers, which correct the
+    QP's gradient (``first_qp``: adjoint-based SQP; with ``rti_hessian = "lagrangian"``). Its
+    fixed points are still KKT points of eq. (4); a later QP costs one reverse sweep through
+    the dynamics instead of their Jacobians."""
     rti_step_tol: NonNegFloat = 0.0
     """RTI stops iterating early once max |Δu| falls below this (0: always all iterations)."""
     rti_condensing: Literal["auto", "numpy", "compiled"] = "auto"
@@ -175,6 +189,16 @@ class MpcConfig:
                 "rti_hessian = 'lagrangian' needs qp_solver = 'daqp' and numpy condensing"
                 f" (got qp_solver = '{self.qp_solver}', rti_condensing = '{self.rti_condensing}')"
             )
+        if self.rti_hessian_stages is not None:
+            if self.rti_hessian != "lagrangian":
+                raise ValueError("rti_hessian_stages needs rti_hessian = 'lagrangian'")
+            if self.rti_hessian_stages > self.horizon_steps:
+                raise ValueError(
+                    f"rti_hessian_stages = {self.rti_hessian_stages} is more than the"
+                    f" {self.horizon_steps} stages of the horizon"
+                )
+        if self.rti_jacobians == "first_qp" and self.rti_hessian != "lagrangian":
+            raise ValueError("rti_jacobians = 'first_qp' needs rti_hessian = 'lagrangian'")
         return self
 
     @property
@@ -339,7 +363,12 @@ class Backend(Protocol):
         u_guess: np.ndarray,
         deadline: float,
         clock: Callable[[], float],
-    ) -> BackendResult: ...
+        *,
+        shift_stages: float | None = None,
+    ) -> BackendResult:
+        """``shift_stages``: how far the warm start was shifted from the previous call's plan,
+        in stages (None: it is not that plan, e.g. a cold start)."""
+        ...
 
 
 class IpoptBackend:
@@ -395,7 +424,7 @@ class IpoptBackend:
         self._u_lb = np.tile(ocp.u_lb[:, None], (1, n))
         self._u_ub = np.tile(ocp.u_ub[:, None], (1, n))
 
-    def solve(self, x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock):
+    def solve(self, x0, x_ref, u_ref, params, x_guess, u_guess, deadline, clock, **_):
         ocp = self.ocp
         n, nx = ocp.horizon_steps, ocp.nx
         x_lb, x_ub = self._x_lb.copy(), self._x_ub.copy()
@@ -525,9 +554,11 @@ class MpcCore:
         def attempt(deadline: float) -> tuple[Plan, bool, str]:
             if not np.isfinite(x0).all():
                 raise FloatingPointError("non-finite value in the measured state x0")
+            warm = self._guess is not None
             guess = self._initial_guess(x0, x_ref, u_ref, elapsed_s)
             r = self.backend.solve(
-                x0, x_ref, u_ref, params, guess.x_traj, guess.u_traj, deadline, self.clock
+                *(x0, x_ref, u_ref, params, guess.x_traj, guess.u_traj, deadline, self.clock),
+                shift_stages=elapsed_s / self.ocp.dt_s if warm else None,
             )
             result.append(r)
             plan = Plan(u_traj=r.u_traj, x_traj=r.x_traj)

@@ -23,6 +23,15 @@ matrices (:meth:`_CondensedQp._project_lagrangian`). The Hessian is evaluated at
 first QP and kept for its later ones; that QP's linearization also returns the RK4 stage
 points and Jacobians that the Hessian's backward sweep needs (:func:`lagrangian_backward`),
 so the forward pass through the network is not repeated.
+
+Two options make an SQP step cheaper without moving its fixed points (``full_sqp`` uses
+both). ``rti_hessian_stages = K`` evaluates only K stages' Hessian blocks per step, in turn
+over the horizon, and shifts the others from the previous step as the warm start is shifted
+(:meth:`_CondensedQp._refresh_lagrangian`). ``rti_jacobians = "first_qp"`` keeps the first
+QP's Jacobians for the step's later QPs and corrects their gradient by the adjoint
+``(J − J̃)ᵀλ`` with the previous QP's multipliers λ (adjoint-based SQP, as in Wirsching, Bock
+and Diehl's real-time iterations with inexact Jacobians): a later QP then costs the dynamics
+and one reverse sweep through them instead of their Jacobians.
 A fixed point of these iterations satisfies the KKT conditions of eq. (4), so iterated to
 convergence this back-end reaches IPOPT's solution (``tests/test_rti.py``). With
 ``rti_iterations = 1`` (the default) it is the real-time iteration: one QP per step. The
@@ -59,6 +68,7 @@ import casadi as ca
 import numpy as np
 
 from groundstation.control.codegen import compile_functions
+from groundstation.control.fallback import shift_rows
 from groundstation.control.mpc import BackendResult, OcpDefinition
 
 __all__ = ["CONDENSED_SOLVERS", "RtiBackend", "qp_solver_options", "rk4_linearization"]
@@ -308,7 +318,24 @@ class RtiBackend:
                 ["h", "J", "H_lag"],
             )
             hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
-        lag_map = lin_nodes_map = None
+        n_fresh = getattr(config, "rti_hessian_stages", None)
+        jacobians = getattr(config, "rti_jacobians", "every_qp")
+        # Later QPs that keep the first QP's Jacobians evaluate the dynamics and the adjoint
+        # λᵀ∂F/∂(x, u) (one reverse sweep), for the gradient correction.
+        adj_map = None
+        if jacobians == "first_qp":
+            xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", ocp.n_params)
+            lams = ca.SX.sym("lam", nx)
+            xn = ocp.dynamics(xs, us, ps)
+            adj = ca.Function(
+                f"{ocp.name}_adj",
+                [xs, us, ps, lams],
+                [xn, ca.gradient(ca.dot(lams, xn), ca.vertcat(xs, us))],
+                ["x", "u", "p", "lam"],
+                ["x_next", "g"],
+            )
+            adj_map = adj.map(f"{ocp.name}_adj_map", "serial", n, [2], [])
+        lag_map = lin_nodes_map = lag_part_map = None
         if self.hessian == "lagrangian" and ocp.xdot is not None:
             # The step's first QP linearizes with the nodes that the Hessian's backward sweep
             # reads, so the forward pass through the network is not repeated.
@@ -317,6 +344,12 @@ class RtiBackend:
             lag_map = lagrangian_backward(ocp).map(f"{ocp.name}_lag_back_map", "serial", n, [2], [])
         elif self.hessian == "lagrangian":
             lag_map = lagrangian_hessian(ocp).map(f"{ocp.name}_lag_hess_map", "serial", n, [2], [])
+        if lag_map is not None and n_fresh is not None and n_fresh < n:
+            # The same sweep over the n_fresh stages a step evaluates afresh.
+            single = (
+                lagrangian_backward(ocp) if lin_nodes_map is not None else lagrangian_hessian(ocp)
+            )
+            lag_part_map = single.map(f"{ocp.name}_lag_part{n_fresh}", "serial", n_fresh, [2], [])
 
         def compile_all(functions: list[ca.Function], prefix: str) -> dict[str, ca.Function]:
             return compile_functions(
@@ -326,10 +359,10 @@ class RtiBackend:
         # Two libraries: the stage functions (they hold the model, so a new network layout
         # or nominal mass recompiles them) and, for the condensed path, the structure
         # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
-        mapped = (lin_map, hlin_map, lag_map, lin_nodes_map)
+        mapped = (lin_map, hlin_map, lag_map, lin_nodes_map, lag_part_map, adj_map)
         stage = compile_all([f for f in mapped if f is not None], ocp.name)
         self.stage_functions = stage
-        lin_map, hlin_map, lag_map, lin_nodes_map = (
+        lin_map, hlin_map, lag_map, lin_nodes_map, lag_part_map, adj_map = (
             None if f is None else stage[f.name()] for f in mapped
         )
         if config.qp_solver in CONDENSED_SOLVERS:
@@ -346,6 +379,8 @@ class RtiBackend:
                 unconstrained_first=bool(getattr(config, "rti_unconstrained_first", True)),
                 lag_map=lag_map,
                 lin_nodes_map=lin_nodes_map,
+                lag_part_map=lag_part_map,
+                adj_map=adj_map,
             )
         elif lag_map is not None:
             raise ValueError("rti_hessian = 'lagrangian' needs qp_solver = 'daqp'")
@@ -379,6 +414,8 @@ class RtiBackend:
         u_guess: np.ndarray,
         deadline: float,
         clock: Callable[[], float],
+        *,
+        shift_stages: float | None = None,
     ) -> BackendResult:
         Xb, Ub = x_guess.T.copy(), np.clip(u_guess, self.ocp.u_lb, self.ocp.u_ub).T
         Xb[:, 0] = x0
@@ -393,7 +430,9 @@ class RtiBackend:
                 break
             # The Lagrangian Hessian is evaluated at the first iteration only and kept for the
             # later ones (measured: better tracking and faster than re-evaluating it).
-            Xn, Un, ok, qp_status = self.qp.iterate(Xb, Ub, x0, Xr, Ur, params, done == 0)
+            Xn, Un, ok, qp_status = self.qp.iterate(
+                Xb, Ub, x0, Xr, Ur, params, first=done == 0, shift_stages=shift_stages
+            )
             if not ok and self.backup_qp is not None:
                 Xn, Un, ok, backup_status = self.backup_qp.iterate(Xb, Ub, x0, Xr, Ur, params)
                 self.n_backup_used += 1
@@ -486,7 +525,7 @@ class _SparseQp:
             f"{ocp.name}_rti_unstack", [z, x0], list(_unstack(z, x0, nx, nu, n))
         )
 
-    def iterate(self, Xb, Ub, x0, Xr, Ur, params, new_hessian=True):  # Gauss–Newton only
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params, first=True, shift_stages=None):  # Gauss–Newton
         g, a, lba, uba, z0 = self._assemble(Xb, Ub, x0, Xr, Ur, params)
         sol = self._qp(h=self._H, g=g, a=a, lba=lba, uba=uba, lbx=self._lbz, ubx=self._ubz, x0=z0)
         stats = self._qp.stats()
@@ -534,12 +573,18 @@ class _CondensedQp:
         unconstrained_first: bool = True,
         lag_map=None,
         lin_nodes_map=None,
+        lag_part_map=None,
+        adj_map=None,
     ) -> None:
         """``lin_map``, ``hlin_map``, ``lag_map``: the (compiled) stage functions mapped over
         the horizon (``lag_map``: None for Gauss–Newton; :func:`lagrangian_backward` with
         ``lin_nodes_map``, the linearization that also returns its nodes, else
         :func:`lagrangian_hessian`); ``compile_structure(functions)`` compiles the Riccati and
-        condensing functions."""
+        condensing functions. ``lag_part_map``: ``lag_map``'s function mapped over the K
+        stages a step evaluates afresh (``rti_hessian_stages``; None: all every step).
+        ``adj_map``: the dynamics and the adjoint ``λᵀ∂F/∂(x, u)``, for later QPs that keep
+        the first QP's Jacobians (``rti_jacobians = "first_qp"``, see :meth:`iterate`;
+        None: every QP re-linearizes)."""
         n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
         if lag_map is not None and mode != "numpy":
             raise ValueError("rti_hessian = 'lagrangian' needs numpy condensing")
@@ -574,6 +619,8 @@ class _CondensedQp:
         """Iterations that condensed the QP and called the solver."""
         self.n_projected = 0
         """Iterations whose Lagrangian Hessian was projected to keep the QP convex."""
+        self.n_adjoint = 0
+        """Later QPs that kept the first QP's Jacobians (``rti_jacobians = "first_qp"``)."""
         # Buffers. CasADi is column-major, so a (rows, cols) CasADi matrix is a C-order numpy
         # array of shape (cols, rows).
         self.X_lin, self.U_lin = np.zeros((n, nx)), np.zeros((n, nu))
@@ -628,12 +675,45 @@ class _CondensedQp:
                     {"x_next": self.F, "A": self.A, "B": self.B, "nodes": self.nodes},
                 )
             self._lag = _bind(lag_map, lag_in, {"L": self.L})
+            self._lag_part = None
+            if lag_part_map is not None:
+                # Gathered inputs of the stages refreshed this step, and their blocks.
+                k = lag_part_map.size2_out(0) // nw  # L is nw × (nw · k)
+                self.n_fresh, self._fresh_turn = k, 0
+                self._part_in = {
+                    name: np.zeros((k, arr.size // n))
+                    for name, arr in lag_in.items()
+                    if name != "p"
+                }
+                self.L_part = np.zeros((k, nw, nw))
+                self._lag_part = _bind(
+                    lag_part_map,
+                    {"p": self.params} | self._part_in,
+                    {"L": self.L_part},
+                )
+                self._part_src = {
+                    name: arr.reshape(n, -1) for name, arr in lag_in.items() if name != "p"
+                }
+                self.L_kept: np.ndarray | None = None  # the last step's blocks, as used
+        # Gradient correction of the QP, per stage (x, u): zero unless later QPs keep the
+        # first QP's Jacobians (adjoint-based SQP, see iterate).
+        self.G = np.zeros((n, nx + nu))
+        self._adj = None
+        if adj_map is not None:
+            self.lam_qp = np.zeros((n, nx))  # the last QP's multipliers: lam_qp[k] = λ_{k+1}
+            self.Gv = np.zeros((n, nx + nu))
+            self._lam_ok = False
+            self._adj = _bind(
+                adj_map,
+                {"x": self.X_lin, "u": self.U_lin, "p": self.params, "lam": self.lam_qp},
+                {"x_next": self.F, "g": self.Gv},
+            )
         self._riccati = None
         if riccati is not None:
             out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
             ric_data = data
             if lagrangian:
-                ric_data, out = data | {"L": self.L}, out | {"Quu": self.Quu}
+                ric_data, out = data | {"L": self.L, "G": self.G}, out | {"Quu": self.Quu}
             self._riccati = _bind(compiled[riccati.name()], ric_data, out)
         if mode == "compiled":
             self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
@@ -652,9 +732,18 @@ class _CondensedQp:
         qp_out = {"x": self.z, "cost": self.cost, "lam_a": self.lam_a, "lam_x": self.lam_x}
         self._solve_qp = _bind(self._qp, qp_in, qp_out)
 
-    def iterate(self, Xb, Ub, x0, Xr, Ur, params, new_hessian=True):
-        """One QP at the linearization point (Xb, Ub); ``new_hessian``: evaluate the
-        Lagrangian Hessian there (else keep the last one)."""
+    def iterate(self, Xb, Ub, x0, Xr, Ur, params, first=True, shift_stages=None):
+        """One QP at the linearization point (Xb, Ub). ``first``: the step's first QP, which
+        evaluates the Lagrangian Hessian there (the later ones keep it). ``shift_stages``:
+        how far this step's warm start was shifted from the last step's plan (None: not that
+        plan), for the kept Hessian.
+
+        With an ``adj_map``, a later QP keeps the first QP's Jacobians Ã, B̃ and evaluates
+        only the dynamics F and the adjoint ``J_kᵀλ_{k+1}`` at its point, λ the multipliers
+        of the previous QP; the QP's gradient gets ``G_k = (J_k − J̃_k)ᵀ λ_{k+1}``, so that at
+        a fixed point (Δw = 0, the same λ) its stationarity is the exact ``∇cost + Jᵀλ = 0``
+        (adjoint-based SQP). Without a valid λ (the first QP failed), it re-linearizes.
+        """
         n = self.n
         self.X_lin[0] = x0
         self.X_lin[1:] = Xb[:, 1:n].T
@@ -662,20 +751,35 @@ class _CondensedQp:
         self.params[:] = params
         self.Xr[:] = Xr.T
         self.Ur[:] = Ur.T
-        hessian = self._lag is not None and new_hessian
+        hessian = self._lag is not None and first
+        adjoint = self._adj is not None and not first and self._lam_ok
         if hessian and self._lin_nodes is not None:
             self._lin_nodes()
+        elif adjoint:
+            self._adj()  # A and B stay the first QP's
+            self._correct_gradient()
+            self.n_adjoint += 1
         else:
             self._lin()
+        if self._adj is not None and not adjoint:
+            self.G[:] = 0.0
         if self._hlin is not None:
             self._hlin()
         projected = False
         if hessian:
             self._costates(Xb[:, n])
-            self._lag()
+            if self._lag_part is None:
+                self._lag()
+            else:
+                self._refresh_lagrangian(shift_stages)
+                projected = True  # every block is positive semidefinite already
         if self._riccati is not None:
             self._riccati()
-            if self._lag is not None and not _positive_definite(self.Quu.reshape(n, -1, self.nu)):
+            if (
+                self._lag is not None
+                and not projected
+                and not _positive_definite(self.Quu.reshape(n, -1, self.nu))
+            ):
                 # Q_uu of every stage is positive definite iff the condensed QP is convex.
                 self._project_lagrangian()
                 projected = True
@@ -685,6 +789,7 @@ class _CondensedQp:
             if self.viol[0] <= 0.0 and np.isfinite(self.U_free.sum() + self.X_pred.sum()):
                 self.n_unconstrained += 1
                 self.lam_h[:] = 0.0
+                self._qp_multipliers(self.U_free, True)
                 return np.column_stack([x0, self.X_pred.T]), self.U_free.T.copy(), True, "ok"
         self.n_qp += 1
         self._condense()
@@ -698,8 +803,40 @@ class _CondensedQp:
         if ok and self.nh:
             self.lam_h[:] = np.maximum(self.lam_a, 0.0)  # keep the Hessian term PSD
         self._predict()
-        U = (self.z * self.scale).reshape(n, self.nu).T
-        return np.column_stack([x0, self.X_pred.T]), U, ok, why
+        U = (self.z * self.scale).reshape(n, self.nu)
+        self._qp_multipliers(U, ok)
+        return np.column_stack([x0, self.X_pred.T]), U.T, ok, why
+
+    def _correct_gradient(self) -> None:
+        """``G_k = J_kᵀλ_{k+1} − [Ã_k B̃_k]ᵀλ_{k+1}``: the adjoint at this QP's point (from
+        ``adj_map``) minus what the kept Jacobians make of the same λ."""
+        n, nx, nu = self.n, self.nx, self.nu
+        At = self.A.reshape(n, nx, nx)  # At[k] = A_kᵀ (CasADi is column-major)
+        Bt = self.B.reshape(n, nu, nx)  # Bt[k] = B_kᵀ
+        self.G[:, :nx] = self.Gv[:, :nx] - np.einsum("kij,kj->ki", At, self.lam_qp)
+        self.G[:, nx:] = self.Gv[:, nx:] - np.einsum("kij,kj->ki", Bt, self.lam_qp)
+
+    def _qp_multipliers(self, U: np.ndarray, ok: bool) -> None:
+        """The multipliers of the QP's dynamics at its solution (``U`` (n, nu), ``X_pred``),
+        from its stationarity in each x_k (no state constraints): ``λ_N = 2P(x_N − x_r,N)``,
+        ``λ_k = 2Q(x_k − x_r,k) + (L_k Δw_k)_x + G_k,x + Ã_kᵀλ_{k+1}``. Only with ``adj_map``."""
+        if self._adj is None:
+            return
+        self._lam_ok = ok and bool(np.isfinite(U).all())
+        if not self._lam_ok:
+            return
+        n, nx = self.n, self.nx
+        X, lam = self.X_pred, self.lam_qp  # X[k] = x_{k+1}; lam[k] = λ_{k+1}
+        c = 2.0 * self.ocp.q_diag * (X[:-1] - self.Xr[1:n]) + self.G[1:, :nx]
+        if self._lag is not None:
+            L3 = self.L.reshape(n, nx + self.nu, nx + self.nu)
+            dx, du = X[:-1] - self.X_lin[1:], U[1:] - self.U_lin[1:]
+            c += np.einsum("kij,kj->ki", L3[1:, :nx, :nx], dx)
+            c += np.einsum("kij,kj->ki", L3[1:, :nx, nx:], du)
+        At = self.A.reshape(n, nx, nx)
+        lam[n - 1] = 2.0 * self.ocp.p_diag * (X[n - 1] - self.Xr[n])
+        for k in range(n - 1, 0, -1):
+            lam[k - 1] = c[k - 1] + At[k] @ lam[k]
 
     def _costates(self, x_last: np.ndarray) -> None:
         """Costates at the linearization point, the multipliers of the dynamics there:
@@ -712,15 +849,38 @@ class _CondensedQp:
         for k in range(n - 2, -1, -1):
             lam[k] = q2 * (self.X_lin[k + 1] - self.Xr[k + 1]) + At[k + 1] @ lam[k + 1]
 
+    def _refresh_lagrangian(self, shift_stages: float | None) -> None:
+        """The Hessian's blocks for this step with ``n_fresh`` of them evaluated afresh: the
+        last step's blocks shifted as the warm start was (linear interpolation, the last
+        held), then the next ``n_fresh`` stages in turn over the horizon evaluated and
+        projected onto the positive semidefinite matrices. Without a last step to shift
+        from (``shift_stages`` None, or the first step), every stage is evaluated."""
+        n, nw = self.n, self.nx + self.nu
+        L3 = self.L.reshape(n, nw, nw)
+        if shift_stages is None or self.L_kept is None:
+            self._lag()
+            _project_psd(L3)
+            self.L_kept = L3.copy()
+            self.n_projected += 1
+            return
+        L3[:] = shift_rows(self.L_kept, shift_stages)
+        idx = (self._fresh_turn + np.arange(self.n_fresh)) % n
+        self._fresh_turn = (self._fresh_turn + self.n_fresh) % n
+        for name, part in self._part_in.items():
+            np.take(self._part_src[name], idx, axis=0, out=part)
+        self._lag_part()
+        _project_psd(self.L_part)
+        L3[idx] = self.L_part
+        self.L_kept[:] = L3
+        self.n_projected += 1
+
     def _project_lagrangian(self) -> None:
         """Each stage's L_k onto the positive semidefinite matrices (eigenvalues clipped at
         0): the QP is then convex, and its fixed points do not move (only curvature
         changes). Used only when the exact QP would not be convex, which keeps Newton's fast
         convergence near a solution, where the condensed Hessian is positive definite."""
         nw = self.nx + self.nu
-        L3 = self.L.reshape(self.n, nw, nw)
-        ev, V = np.linalg.eigh(L3)
-        np.matmul(V * np.maximum(ev, 0.0)[:, None, :], V.transpose(0, 2, 1), out=L3)
+        _project_psd(self.L.reshape(self.n, nw, nw))
         self.n_projected += 1
 
     def _numpy_condense(self) -> None:
@@ -793,6 +953,7 @@ class _CondensedQp:
             c = slice(k * nu, (k + 1) * nu)
             d_u = -self.U_lin[k]
             H[c, c] += 0.5 * Luu
+            g[c] += 0.5 * self.G[k, nx:]  # the gradient correction Gᵀ Δw (zero unless adjoint)
             if k == 0:  # x_0 is the measurement, not a variable
                 g[c] += 0.5 * (Luu @ d_u)
                 continue
@@ -803,7 +964,7 @@ class _CondensedQp:
             H[:m, :m] += 0.5 * (Gk.T @ Lxx @ Gk)
             H[:m, c] += cross
             H[c, :m] += cross.T
-            g[:m] += 0.5 * (Gk.T @ (Lxx @ d_x + Lxu @ d_u))
+            g[:m] += 0.5 * (Gk.T @ (Lxx @ d_x + Lxu @ d_u + self.G[k, :nx]))
             g[c] += 0.5 * (Lxu.T @ d_x + Luu @ d_u)
 
     def _numpy_predict(self) -> None:
@@ -836,6 +997,13 @@ class _CondensedQp:
         if stat > tol or viol > tol * (1.0 + np.max(np.abs(z))):
             return False, f"KKT check failed (stationarity {stat:.1e}, infeasibility {viol:.1e})"
         return True, "ok"
+
+
+def _project_psd(blocks: np.ndarray) -> None:
+    """Each symmetric matrix of the stack ``blocks`` (k, m, m), in place, onto the positive
+    semidefinite matrices (eigenvalues clipped at 0)."""
+    ev, V = np.linalg.eigh(blocks)
+    np.matmul(V * np.maximum(ev, 0.0)[:, None, :], V.transpose(0, 2, 1), out=blocks)
 
 
 def _positive_definite(blocks: np.ndarray) -> bool:
@@ -923,6 +1091,7 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
     sym = _stage_data_symbols(ocp)
     if lagrangian:
         sym["L"] = ca.MX.sym("L", nw, nw * n)
+        sym["G"] = ca.MX.sym("G", nw, n)
     F, A, B, Xl, Ul, Xr, Ur = (sym[k] for k in ("F", "A", "B", "Xl", "Ul", "Xr", "Ur"))
     Q, R, P = (ca.DM(np.diag(d)) for d in (ocp.q_diag, ocp.r_diag, ocp.p_diag))
     # Q_uu is small (nu × nu) and positive definite: solved symbolically, inlined.
@@ -949,6 +1118,9 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
             Qt = Qt + 0.5 * Lxx
             qt = qt + 0.5 * (ca.mtimes(Lxx, Xl[:, k]) + ca.mtimes(Lxu, Ul[:, k]))
             Nt = 0.5 * Lxu.T
+            # The gradient correction Gᵀ Δw (adjoint-based SQP; zero otherwise).
+            qt = qt - 0.5 * sym["G"][:nx, k]
+            rt = rt - 0.5 * sym["G"][nx:, k]
         w = ca.mtimes(S, cs[k]) + s
         SB = ca.mtimes(S, Bs[k])
         Quu = Rt + ca.mtimes(Bs[k].T, SB)
