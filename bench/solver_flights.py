@@ -160,15 +160,10 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the rows and the summary here")
     args = ap.parse_args()
-    backends = [b for b in args.backends.split(",") if b]
+    backends = parse_backends(args.backends)
     scenarios = tuple(s for s in args.scenarios.split(",") if s)
     trajectories = tuple(t for t in args.trajectories.split(",") if t)
     check_flights(scenarios, trajectories)
-    for b in backends:
-        try:
-            mpc_for(b)  # a typo fails now, not after the first flights
-        except ValueError as exc:
-            raise SystemExit(str(exc)) from None
     rows = []
     if args.reference:
         rows = reference_rows(
@@ -183,10 +178,7 @@ def main() -> int:
         for t in trajectories
         for b in backends
     ]
-    with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
-        for row in pool.map(fly_backend, *zip(*tasks, strict=True)):
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    rows += fly_all(fly_backend, tasks, args.jobs)
     summary = summarize(rows)
     for backend, s in summary.items():
         print(
@@ -197,6 +189,28 @@ def main() -> int:
         with open(args.json, "w") as fh:
             json.dump({"rows": rows, "summary": summary}, fh, indent=2)
     return 0
+
+
+def parse_backends(text: str) -> list[str]:
+    """The comma-separated back-ends, each checked now (a typo fails before any flight)."""
+    backends = [b for b in text.split(",") if b]
+    for b in backends:
+        try:
+            mpc_for(b)
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
+    return backends
+
+
+def fly_all(fn, tasks: list[tuple], jobs: int) -> list[dict]:
+    """``fn(*task)`` for every task in a pool of ``jobs`` spawned processes, each row printed
+    as JSON as it arrives, in the tasks' order."""
+    rows = []
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+        for row in pool.map(fn, *zip(*tasks, strict=True)):
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
 
 
 if __name__ == "__main__":

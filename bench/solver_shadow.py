@@ -17,20 +17,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from bench.solver import mpc_for
-from bench.solver_flights import SCENARIOS, TRAJECTORIES
+from bench.solver_flights import SCENARIOS, TRAJECTORIES, fly_all, parse_backends
 
 
 def shadow_flight(
     controller: str, backend: str, scenario: str, trajectory: str, duration_s: float, every: int
 ) -> dict:
     """One flight of ``backend`` with an IPOPT twin solving every ``every``-th step."""
-    from bench.solver import fly
+    from bench.solver import fly, mpc_for
     from groundstation.control.controllers import build_controller
     from groundstation.experiments.knode_sim import load_sim_knode
 
@@ -105,21 +102,12 @@ def main() -> int:
     args = ap.parse_args()
     if args.every < 1 or args.flights < 1:
         raise SystemExit("--every and --flights must be at least 1")
-    backends = [b for b in args.backends.split(",") if b]
-    for b in backends:
-        try:
-            mpc_for(b)  # a typo fails now, not after the first flights
-        except ValueError as exc:
-            raise SystemExit(str(exc)) from None
+    backends = parse_backends(args.backends)
     flights = [(s, t) for s in SCENARIOS for t in TRAJECTORIES][: args.flights]
     tasks = [
         (args.controller, b, s, t, args.duration, args.every) for s, t in flights for b in backends
     ]
-    rows = []
-    with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context("spawn")) as pool:
-        for row in pool.map(shadow_flight, *zip(*tasks, strict=True)):
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    rows = fly_all(shadow_flight, tasks, args.jobs)
     summary = summarize(rows)
     for backend, s in summary.items():
         print(

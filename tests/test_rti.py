@@ -534,6 +534,30 @@ def test_first_qp_jacobians_keep_a_and_b_and_evaluate_the_dynamics_at_the_new_po
     np.testing.assert_allclose(a.F, b.F, rtol=1e-12, atol=1e-12)
 
 
+def test_reused_riccati_gains_and_multipliers_agree_with_the_full_recursion():
+    """A later (adjoint) QP runs only the Riccati's vector recursion with the first QP's
+    gains; the full recursion on the same data gives the same plan, and the multipliers the
+    recursion returns (``λ = ∇V``) equal those from the QP's stationarity in each x_k."""
+    layout = KnodeLayout(hidden=4)
+    mpc = _cheap_sqp(rti_jacobians="first_qp")
+    qp = mpc._core.backend.qp
+    params = mpc._params(random_theta(layout), np.array([0.2, -0.1, 0.6, 3.0, -2.0, 1.0]))
+    x0, x_ref, u_ref = fixed_problems()[0]
+    U1 = np.tile([HOVER_N, 1e-4, -1e-4, 2e-5], (8, 1)).T
+    X1 = np.tile(x0, (9, 1)).T
+    X2, U2, ok, _ = qp.iterate(X1, U1, x0, x_ref.T, u_ref.T, params, first=True)
+    assert ok and qp.n_unconstrained == 1
+    qp.iterate(X2, U2, x0, x_ref.T, u_ref.T, params, first=False)
+    assert qp.n_adjoint == 1 and qp.n_unconstrained == 2  # the vector recursion's answer
+    assert np.abs(qp.G_corr).max() > 0  # the gradient correction is in play
+    vec = qp.U_free.copy(), qp.X_pred.copy(), qp.lam_qp.copy()
+    qp._riccati()
+    for got, want in zip(vec, (qp.U_free, qp.X_pred, qp.lam_qp), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+    qp._qp_multipliers(qp.U_free, True)
+    np.testing.assert_allclose(vec[2], qp.lam_qp, rtol=1e-7, atol=1e-9 * np.abs(vec[2]).max())
+
+
 def test_the_mpc_tells_the_backend_how_far_the_warm_start_was_shifted():
     """None on a cold start (and after a reset), elapsed / dt afterwards."""
     mpc = _cheap_sqp()

@@ -597,6 +597,11 @@ class _CondensedQp:
         riccati = _riccati_function(ocp, lagrangian) if unconstrained_first else None
         if riccati is not None:
             functions.append(riccati)
+        # Later QPs with the first QP's Jacobians (and Hessian) reuse its Riccati gains.
+        riccati_vec = None
+        if riccati is not None and lagrangian and adj_map is not None:
+            riccati_vec = _riccati_function(ocp, lagrangian, reuse_gains=True)
+            functions.append(riccati_vec)
         if mode == "compiled":
             condense, predict = _condensing_functions(ocp, self.scale)
             functions += [condense, predict]
@@ -697,7 +702,7 @@ class _CondensedQp:
                 self.L_kept: np.ndarray | None = None  # the last step's blocks, as used
         # Gradient correction of the QP, per stage (x, u): zero unless later QPs keep the
         # first QP's Jacobians (adjoint-based SQP, see iterate).
-        self.G = np.zeros((n, nx + nu))
+        self.G_corr = np.zeros((n, nx + nu))
         self._adj = None
         if adj_map is not None:
             self.lam_qp = np.zeros((n, nx))  # the last QP's multipliers: lam_qp[k] = λ_{k+1}
@@ -713,8 +718,18 @@ class _CondensedQp:
             out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
             ric_data = data
             if lagrangian:
-                ric_data, out = data | {"L": self.L, "G": self.G}, out | {"Quu": self.Quu}
+                ric_data = data | {"L": self.L, "G": self.G_corr}
+                # lam_qp: the multipliers the next (adjoint) QP reads; scratch otherwise.
+                self.lam_ric = self.lam_qp if adj_map is not None else np.zeros((n, nx))
+                gains = {"K": np.zeros((n, nx, nu)), "S": np.zeros((n, nx, nx))}
+                gains["Minv"] = np.zeros((n, nu, nu))
+                out |= {"Quu": self.Quu, "lam": self.lam_ric} | gains
             self._riccati = _bind(compiled[riccati.name()], ric_data, out)
+            self._riccati_vec = None
+            if riccati_vec is not None:
+                vec_out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
+                vec_out["lam"] = self.lam_qp
+                self._riccati_vec = _bind(compiled[riccati_vec.name()], ric_data | gains, vec_out)
         if mode == "compiled":
             self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
             outputs = {"H": self.H, "g": self.g, "G": self.G, "s": self.s, "a": self.a_nz}
@@ -762,7 +777,7 @@ class _CondensedQp:
         else:
             self._lin()
         if self._adj is not None and not adjoint:
-            self.G[:] = 0.0
+            self.G_corr[:] = 0.0
         if self._hlin is not None:
             self._hlin()
         projected = False
@@ -774,7 +789,12 @@ class _CondensedQp:
                 self._refresh_lagrangian(shift_stages)
                 projected = True  # every block is positive semidefinite already
         if self._riccati is not None:
-            self._riccati()
+            if adjoint and self._riccati_vec is not None:
+                # A, B and L are the first QP's: so are its gains, which were convex.
+                self._riccati_vec()
+                projected = True
+            else:
+                self._riccati()
             if (
                 self._lag is not None
                 and not projected
@@ -789,7 +809,8 @@ class _CondensedQp:
             if self.viol[0] <= 0.0 and np.isfinite(self.U_free.sum() + self.X_pred.sum()):
                 self.n_unconstrained += 1
                 self.lam_h[:] = 0.0
-                self._qp_multipliers(self.U_free, True)
+                if self._adj is not None:
+                    self._lam_ok = True  # the Riccati recursion wrote them to lam_qp
                 return np.column_stack([x0, self.X_pred.T]), self.U_free.T.copy(), True, "ok"
         self.n_qp += 1
         self._condense()
@@ -813,8 +834,8 @@ class _CondensedQp:
         n, nx, nu = self.n, self.nx, self.nu
         At = self.A.reshape(n, nx, nx)  # At[k] = A_kᵀ (CasADi is column-major)
         Bt = self.B.reshape(n, nu, nx)  # Bt[k] = B_kᵀ
-        self.G[:, :nx] = self.Gv[:, :nx] - np.einsum("kij,kj->ki", At, self.lam_qp)
-        self.G[:, nx:] = self.Gv[:, nx:] - np.einsum("kij,kj->ki", Bt, self.lam_qp)
+        self.G_corr[:, :nx] = self.Gv[:, :nx] - np.einsum("kij,kj->ki", At, self.lam_qp)
+        self.G_corr[:, nx:] = self.Gv[:, nx:] - np.einsum("kij,kj->ki", Bt, self.lam_qp)
 
     def _qp_multipliers(self, U: np.ndarray, ok: bool) -> None:
         """The multipliers of the QP's dynamics at its solution (``U`` (n, nu), ``X_pred``),
@@ -827,7 +848,7 @@ class _CondensedQp:
             return
         n, nx = self.n, self.nx
         X, lam = self.X_pred, self.lam_qp  # X[k] = x_{k+1}; lam[k] = λ_{k+1}
-        c = 2.0 * self.ocp.q_diag * (X[:-1] - self.Xr[1:n]) + self.G[1:, :nx]
+        c = 2.0 * self.ocp.q_diag * (X[:-1] - self.Xr[1:n]) + self.G_corr[1:, :nx]
         if self._lag is not None:
             L3 = self.L.reshape(n, nx + self.nu, nx + self.nu)
             dx, du = X[:-1] - self.X_lin[1:], U[1:] - self.U_lin[1:]
@@ -953,7 +974,7 @@ class _CondensedQp:
             c = slice(k * nu, (k + 1) * nu)
             d_u = -self.U_lin[k]
             H[c, c] += 0.5 * Luu
-            g[c] += 0.5 * self.G[k, nx:]  # the gradient correction Gᵀ Δw (zero unless adjoint)
+            g[c] += 0.5 * self.G_corr[k, nx:]  # the gradient correction Gᵀ Δw (zero unless adjoint)
             if k == 0:  # x_0 is the measurement, not a variable
                 g[c] += 0.5 * (Luu @ d_u)
                 continue
@@ -964,7 +985,7 @@ class _CondensedQp:
             H[:m, :m] += 0.5 * (Gk.T @ Lxx @ Gk)
             H[:m, c] += cross
             H[c, :m] += cross.T
-            g[:m] += 0.5 * (Gk.T @ (Lxx @ d_x + Lxu @ d_u + self.G[k, :nx]))
+            g[:m] += 0.5 * (Gk.T @ (Lxx @ d_x + Lxu @ d_u + self.G_corr[k, :nx]))
             g[c] += 0.5 * (Lxu.T @ d_x + Luu @ d_u)
 
     def _numpy_predict(self) -> None:
@@ -1068,10 +1089,13 @@ def _stage_data_symbols(ocp: OcpDefinition):
     return sym
 
 
-def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Function:
-    """``riccati(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag][, L]) -> (U, X, viol[, Quu])``: the
-    optimum of the linearized QP without its inequalities, by a backward Riccati recursion and
-    a forward rollout, and the largest violation of the inequalities there (≤ 0: all hold).
+def _riccati_function(
+    ocp: OcpDefinition, lagrangian: bool = False, reuse_gains: bool = False
+) -> ca.Function:
+    """``riccati(F, A, B, Xl, Ul, Xr, Ur[, Hk, Jk, Hlag][, L, G]) -> (U, X, viol[, Quu, lam,
+    K, S, Minv])``: the optimum of the linearized QP without its inequalities, by a backward
+    Riccati recursion and a forward rollout, and the largest violation of the inequalities
+    there (≤ 0: all hold).
 
     Value function ``V_k(x) = xᵀ S_k x + 2 s_kᵀ x``, from ``S_N = P``, ``s_N = −P x_r,N``.
     With ``x_{k+1} = A x + B u + c``, ``c = F − A x̄ − B ū`` and the input cost
@@ -1082,9 +1106,14 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
         S ← Q + Aᵀ S A + Q_uxᵀ K,  s ← Aᵀ w − Q x_r + Q_uxᵀ k
 
     With ``lagrangian``, the dynamics' curvature ``½ Δwᵀ L_k Δw`` (``Δw = (x − x̄, u − ū)``,
-    ``L_k`` the input ``L``) joins the stage cost: ``Q̃ = Q + ½L_xx``, ``R̃ += ½L_uu``,
-    ``Q_ux += ½L_xuᵀ``, ``q̃ = Q x_r + ½(L_xx x̄ + L_xu ū)``, ``r̃ += ½L_ux x̄``, and each
-    stage's ``Q_uu`` is returned: all positive definite iff the condensed QP is convex.
+    ``L_k`` the input ``L``) and a gradient term ``G_kᵀ Δw`` join the stage cost:
+    ``Q̃ = Q + ½L_xx``, ``R̃ += ½L_uu``, ``Q_ux += ½L_xuᵀ``, ``q̃ = Q x_r + ½(L_xx x̄ + L_xu ū
+    − G_x)``, ``r̃ += ½(L_ux x̄ − G_u)``. It also returns each stage's ``Q_uu`` (all positive
+    definite iff the condensed QP is convex), the multipliers of the dynamics at the solution,
+    ``lam`` (column k: ``λ_{k+1} = ∇V_{k+1}(x_{k+1}) = 2(S_{k+1} x_{k+1} + s_{k+1})``), and
+    what a QP with the same A, B and L can reuse: ``K``, ``S`` (column block k: S_{k+1}) and
+    ``Minv = −Q_uu⁻¹``. ``reuse_gains``: the function that takes those three as inputs and
+    runs only the vector recursion (s, k) and the rollout, O(N nx²) instead of O(N nx³).
     """
     n, nx, nu, nh = ocp.horizon_steps, ocp.nx, ocp.nu, ocp.nh
     nw = nx + nu
@@ -1092,17 +1121,26 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
     if lagrangian:
         sym["L"] = ca.MX.sym("L", nw, nw * n)
         sym["G"] = ca.MX.sym("G", nw, n)
+    if reuse_gains:
+        if not lagrangian:
+            raise ValueError("reuse_gains needs lagrangian")
+        sym["K"] = ca.MX.sym("K", nu, nx * n)
+        sym["S"] = ca.MX.sym("S", nx, nx * n)
+        sym["Minv"] = ca.MX.sym("Minv", nu, nu * n)
     F, A, B, Xl, Ul, Xr, Ur = (sym[k] for k in ("F", "A", "B", "Xl", "Ul", "Xr", "Ur"))
     Q, R, P = (ca.DM(np.diag(d)) for d in (ocp.q_diag, ocp.r_diag, ocp.p_diag))
-    # Q_uu is small (nu × nu) and positive definite: solved symbolically, inlined.
+    # Q_uu is small (nu × nu) and positive definite: solved symbolically, inlined. With
+    # lagrangian the right-hand side also has the identity, for Minv.
     M = ca.SX.sym("M", nu, nu)
-    rhs = ca.SX.sym("rhs", nu, nx + 1)
-    small_solve = ca.Function(f"{_structure_tag(ocp)}_small_solve", [M, rhs], [ca.solve(M, rhs)])
+    rhs = ca.SX.sym("rhs", nu, nx + 1 + (nu if lagrangian else 0))
+    small_solve = ca.Function(
+        f"{_structure_tag(ocp)}_small_solve{rhs.size2()}", [M, rhs], [ca.solve(M, rhs)]
+    )
     As = [A[:, k * nx : (k + 1) * nx] for k in range(n)]
     Bs = [B[:, k * nu : (k + 1) * nu] for k in range(n)]
     cs = [F[:, k] - ca.mtimes(As[k], Xl[:, k]) - ca.mtimes(Bs[k], Ul[:, k]) for k in range(n)]
     S, s = ca.MX(P), -ca.mtimes(P, Xr[:, n])
-    gains, Quus = [None] * n, [None] * n
+    gains, Quus, values, minvs = [None] * n, [None] * n, [None] * n, [None] * n
     for k in range(n - 1, -1, -1):
         Rt, rt = ca.MX(R), ca.mtimes(R, Ur[:, k])
         Qt, qt = ca.MX(Q), ca.mtimes(Q, Xr[:, k])
@@ -1118,23 +1156,33 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
             Qt = Qt + 0.5 * Lxx
             qt = qt + 0.5 * (ca.mtimes(Lxx, Xl[:, k]) + ca.mtimes(Lxu, Ul[:, k]))
             Nt = 0.5 * Lxu.T
-            # The gradient correction Gᵀ Δw (adjoint-based SQP; zero otherwise).
+            # The gradient term Gᵀ Δw (adjoint-based SQP; zero otherwise).
             qt = qt - 0.5 * sym["G"][:nx, k]
             rt = rt - 0.5 * sym["G"][nx:, k]
+        if reuse_gains:
+            S = sym["S"][:, k * nx : (k + 1) * nx]  # S_{k+1}, from the QP that made the gains
+        values[k] = (S, s)
         w = ca.mtimes(S, cs[k]) + s
         SB = ca.mtimes(S, Bs[k])
-        Quu = Rt + ca.mtimes(Bs[k].T, SB)
         Qux = ca.mtimes(SB.T, As[k])
         if Nt is not None:
             Qux = Qux + Nt
-        Quus[k] = Quu
         qu = ca.mtimes(Bs[k].T, w) - rt
-        sol = small_solve(Quu, ca.horzcat(Qux, qu))
-        K, kff = -sol[:, :nx], -sol[:, nx]
+        if reuse_gains:
+            K = sym["K"][:, k * nx : (k + 1) * nx]
+            kff = ca.mtimes(sym["Minv"][:, k * nu : (k + 1) * nu], qu)
+        else:
+            Quu = Rt + ca.mtimes(Bs[k].T, SB)
+            Quus[k] = Quu
+            parts = [Qux, qu] + ([ca.MX.eye(nu)] if lagrangian else [])
+            sol = small_solve(Quu, ca.horzcat(*parts))
+            K, kff = -sol[:, :nx], -sol[:, nx]
+            minvs[k] = -sol[:, nx + 1 :] if lagrangian else None
         gains[k] = (K, kff)
         if k > 0:
-            S = Qt + ca.mtimes([As[k].T, S, As[k]]) + ca.mtimes(Qux.T, K)
-            S = 0.5 * (S + S.T)
+            if not reuse_gains:
+                S = Qt + ca.mtimes([As[k].T, S, As[k]]) + ca.mtimes(Qux.T, K)
+                S = 0.5 * (S + S.T)
             s = ca.mtimes(As[k].T, w) - qt + ca.mtimes(Qux.T, kff)
     x = Xl[:, 0]
     us, xs = [], []
@@ -1167,8 +1215,13 @@ def _riccati_function(ocp: OcpDefinition, lagrangian: bool = False) -> ca.Functi
                 viol.append(h_lin[i, :].T - ocp.h_ub[i])
     outputs, names = [U, X, ca.mmax(ca.vertcat(*viol))], ["U", "X", "viol"]
     if lagrangian:
-        outputs, names = [*outputs, ca.horzcat(*Quus)], [*names, "Quu"]
-    suffix = "_lag" if lagrangian else ""
+        lam = [2.0 * (ca.mtimes(values[k][0], xs[k]) + values[k][1]) for k in range(n)]
+        outputs, names = [*outputs, ca.horzcat(*lam)], [*names, "lam"]
+    if lagrangian and not reuse_gains:
+        reuse = [ca.horzcat(*Quus), ca.horzcat(*(g[0] for g in gains))]
+        reuse += [ca.horzcat(*(v[0] for v in values)), ca.horzcat(*minvs)]
+        outputs, names = [*outputs, *reuse], [*names, "Quu", "K", "S", "Minv"]
+    suffix = ("_lag" if lagrangian else "") + ("_vec" if reuse_gains else "")
     return ca.Function(
         f"{_structure_tag(ocp)}_riccati{suffix}", list(sym.values()), outputs, list(sym), names
     )
