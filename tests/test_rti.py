@@ -481,22 +481,24 @@ def test_partial_hessian_shifts_the_kept_blocks_and_refreshes_stages_in_turn():
     n, nw = qp.n, qp.nx + qp.nu
 
     def full_projected():
+        kept = qp.L.copy()  # the blocks the next step shifts
         qp._lag()  # the full sweep at the current linearization point
         blocks = qp.L.reshape(n, nw, nw).copy()
+        qp.L[:] = kept
         _project_psd(blocks)
         return blocks
 
     qp.iterate(X, U, x0, x_ref.T, u_ref.T, params, first=True, shift_stages=None)
-    first = qp.L_kept.copy()
+    first = qp.L.reshape(n, nw, nw).copy()
     np.testing.assert_allclose(first, full_projected(), rtol=0, atol=1e-9 * np.abs(first).max())
     turns = []
     for _ in range(4):
-        before = qp.L_kept.copy()
+        before = qp.L.reshape(n, nw, nw).copy()
         turn = qp._fresh_turn
         qp.iterate(X, U, x0, x_ref.T, u_ref.T, params, first=True, shift_stages=1.0)
         fresh = [(turn + i) % n for i in range(2)]
         turns += fresh
-        kept = qp.L_kept
+        kept = qp.L.reshape(n, nw, nw)
         want = full_projected()
         for k in range(n):
             if k in fresh:

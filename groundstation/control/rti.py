@@ -699,7 +699,7 @@ class _CondensedQp:
                 self._part_src = {
                     name: arr.reshape(n, -1) for name, arr in lag_in.items() if name != "p"
                 }
-                self.L_kept: np.ndarray | None = None  # the last step's blocks, as used
+                self._kept = False  # whether L holds a last step's blocks to shift
         # Gradient correction of the QP, per stage (x, u): zero unless later QPs keep the
         # first QP's Jacobians (adjoint-based SQP, see iterate).
         self.G_corr = np.zeros((n, nx + nu))
@@ -720,10 +720,10 @@ class _CondensedQp:
             if lagrangian:
                 ric_data = data | {"L": self.L, "G": self.G_corr}
                 # lam_qp: the multipliers the next (adjoint) QP reads; scratch otherwise.
-                self.lam_ric = self.lam_qp if adj_map is not None else np.zeros((n, nx))
+                lam = self.lam_qp if adj_map is not None else np.zeros((n, nx))
                 gains = {"K": np.zeros((n, nx, nu)), "S": np.zeros((n, nx, nx))}
                 gains["Minv"] = np.zeros((n, nu, nu))
-                out |= {"Quu": self.Quu, "lam": self.lam_ric} | gains
+                out |= {"Quu": self.Quu, "lam": lam} | gains
             self._riccati = _bind(compiled[riccati.name()], ric_data, out)
             self._riccati_vec = None
             if riccati_vec is not None:
@@ -878,13 +878,14 @@ class _CondensedQp:
         from (``shift_stages`` None, or the first step), every stage is evaluated."""
         n, nw = self.n, self.nx + self.nu
         L3 = self.L.reshape(n, nw, nw)
-        if shift_stages is None or self.L_kept is None:
+        # L is left as the last step used it: later QPs and the Riccati only read it.
+        if shift_stages is None or not self._kept:
             self._lag()
             _project_psd(L3)
-            self.L_kept = L3.copy()
+            self._kept = True
             self.n_projected += 1
             return
-        L3[:] = shift_rows(self.L_kept, shift_stages)
+        L3[:] = shift_rows(L3, shift_stages)
         idx = (self._fresh_turn + np.arange(self.n_fresh)) % n
         self._fresh_turn = (self._fresh_turn + self.n_fresh) % n
         for name, part in self._part_in.items():
@@ -892,7 +893,6 @@ class _CondensedQp:
         self._lag_part()
         _project_psd(self.L_part)
         L3[idx] = self.L_part
-        self.L_kept[:] = L3
         self.n_projected += 1
 
     def _project_lagrangian(self) -> None:
