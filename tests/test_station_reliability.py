@@ -295,7 +295,11 @@ _STATION_PROCESS = textwrap.dedent(
         zenoh_port=zport, mavlink_port=mport,
     )
     mission = dataclasses.replace(cfg.mission, takeoff_s=1.5, settle_s=0.5)
-    cfg = dataclasses.replace(cfg, mission=mission)
+    # This test is about the station dying, not mocap loss: a stall of the loaded test
+    # machine longer than the default 30 ms must not put the station in hold and, 10 s
+    # later, land it before the test kills it.
+    watchdog = dataclasses.replace(cfg.watchdog, stale_after_s=0.3)
+    cfg = dataclasses.replace(cfg, mission=mission, watchdog=watchdog)
     fly_over_wire(build_station_core(cfg), lockstep=False)
     """
 )
