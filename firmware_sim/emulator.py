@@ -29,7 +29,8 @@ T is ``control_period_s`` (10 ms); setpoints are numbered k = 0, 1, 2, ...
    ``FIRST_SUBSCRIBER_WAIT_S``) until a Zenoh subscriber matches its mocap key: a pose
    published before the subscription has reached it would be lost and both sides would
    wait for each other. With ``mocap.latency_s = L > 0`` the pose stamped (k+1)·T is published
-   ceil(L/T) periods later, so wait for the newest pose instead. Because time is driven by
+   ceil(L/T) periods later (and ``latency_jitter_s`` adds up to its value), so wait for the
+   newest pose instead. Because time is driven by
    the setpoints, the offboard-loss failsafe triggers in lockstep only through rejected
    setpoints; in realtime it triggers when the stream stops.
 

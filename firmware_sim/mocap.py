@@ -26,7 +26,10 @@ The measurement model (:class:`MocapModel`) is pure and deterministic for a seed
 the true state every ``1/rate_hz`` of simulation time, adds Gaussian position noise
 (σ per axis) and a random small rotation (σ per axis, body frame), drops a sample with
 probability ``dropout_probability``, and releases each kept sample ``latency_s`` after it was
-measured.
+measured, plus, with ``latency_jitter_s`` > 0, an extra delay uniform in
+``[0, latency_jitter_s]`` drawn per sample. Samples stay in order, as on one stream (a
+sample is released only after the one before it, so a short delay behind a long one waits).
+The emulator releases samples at its plant ticks (2 ms), so delays are rounded up to a tick.
 """
 
 from __future__ import annotations
@@ -76,6 +79,8 @@ class MocapParams:
     """Standard deviation of the attitude noise per body axis, rad."""
     latency_s: Annotated[float, Field(ge=0)] = 0.0
     """Delay from measurement to publication, s."""
+    latency_jitter_s: Annotated[float, Field(ge=0)] = 0.0
+    """Extra delay of each sample, uniform in ``[0, latency_jitter_s]``, s (order kept)."""
     dropout_probability: Annotated[float, Field(ge=0, lt=1)] = 0.0
     """Probability that a sample is lost."""
     seed: int = 0
@@ -119,7 +124,9 @@ class MocapModel:
         self._rng = np.random.default_rng(params.seed)
         self._next_k = 0
         self._t0_s: float | None = None
-        self._queue: deque[PoseSample] = deque()
+        # A stream of its own, so adding jitter leaves a seed's noise and dropouts unchanged.
+        self._jitter_rng = np.random.default_rng(np.random.SeedSequence(params.seed).spawn(1)[0])
+        self._queue: deque[tuple[float, PoseSample]] = deque()
         self.dropped = 0
         """Samples lost to dropouts so far."""
 
@@ -137,6 +144,9 @@ class MocapModel:
         # Every sample draws the same numbers, so a seed gives the same run at any setting.
         draws = self._rng.standard_normal(6)
         lost = self._rng.random() < p.dropout_probability
+        delay_s = p.latency_s
+        if p.latency_jitter_s > 0:
+            delay_s += p.latency_jitter_s * self._jitter_rng.random()
         if lost:
             self.dropped += 1
             return None
@@ -149,15 +159,16 @@ class MocapModel:
             q = quat_multiply(q, quat_from_axis_angle(noise_r, float(np.linalg.norm(noise_r))))
             q /= np.linalg.norm(q)
         sample = PoseSample(k, t_s, pos, q)
-        self._queue.append(sample)
+        self._queue.append((t_s + delay_s, sample))
         return sample
 
     def ready(self, t_s: float) -> list[PoseSample]:
-        """Samples whose latency has elapsed by ``t_s``, oldest first (removed from the queue)."""
+        """Samples whose delay has elapsed by ``t_s``, oldest first (removed from the queue).
+
+        Only the head is tested: a sample never overtakes the one before it."""
         out = []
-        lat = self.params.latency_s
-        while self._queue and self._queue[0].stamp_s + lat <= t_s + 1e-9:
-            out.append(self._queue.popleft())
+        while self._queue and self._queue[0][0] <= t_s + 1e-9:
+            out.append(self._queue.popleft()[1])
         return out
 
 

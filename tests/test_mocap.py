@@ -93,6 +93,43 @@ def test_model_noise_dropouts_and_latency_statistics():
     assert np.all(gaps >= 1) and np.sum(gaps - 1) == m.dropped
 
 
+def test_model_latency_jitter_keeps_order_bounds_and_the_seed_s_noise():
+    """Jitter: each sample leaves at max(the one before's release, its stamp + L + J·u) rounded
+    up to a tick, u ~ U(0, 1) from the jitter's own stream; so a seed's noise and dropouts are
+    those without jitter. J above the period makes samples wait for the one before."""
+    base = dict(position_noise_std_m=0.002, dropout_probability=0.05, latency_s=0.005, seed=4)
+    tick_s, n_ticks, jitter_s = 0.002, 50_000, 0.025
+    runs = {}
+    for j in (0.0, jitter_s):
+        m = MocapModel(MocapParams(**base, latency_jitter_s=j))
+        x = hover_state((0.0, 0.0, 1.0))
+        released = []
+        for k in range(n_ticks):
+            t = k * tick_s
+            m.measure(t, x)
+            released.extend((k, s) for s in m.ready(t))
+        runs[j] = (m.dropped, released)
+    dropped0, rel0 = runs[0.0]
+    dropped, rel = runs[jitter_s]
+    assert dropped == dropped0
+    seqs = [s.seq for _, s in rel]
+    assert seqs == [s.seq for _, s in rel0][: len(seqs)]  # same samples, in order
+    for (_, a), (_, b) in zip(rel, rel0[: len(rel)], strict=True):
+        np.testing.assert_array_equal(a.position_world_m, b.position_world_m)
+    # The release tick by the rule above (one draw per sampling instant, dropped or not).
+    u = np.random.default_rng(np.random.SeedSequence(4).spawn(1)[0]).random(n_ticks // 5)
+    expected, prev = [], 0
+    for _, s in rel:
+        due = s.stamp_s + 0.005 + jitter_s * u[s.seq]
+        prev = max(prev, int(np.ceil(due / tick_s - 1e-6)))
+        expected.append(prev)
+    assert [k for k, _ in rel] == expected
+    delay = np.array([k * tick_s - s.stamp_s for k, s in rel])
+    assert delay.min() >= 0.005 - 1e-9 and delay.max() <= 0.005 + jitter_s + tick_s + 1e-9
+    assert np.sum(np.diff(expected) == 0) > 100  # some did wait: two leave in one tick
+    assert np.all(np.diff([s.stamp_s for _, s in rel]) > 0)
+
+
 def test_realtime_mocap_rate_is_100hz_over_10s():
     """The issue's realtime test: 100 Hz ± 2 % over 10 s, received over Zenoh."""
     import zenoh
