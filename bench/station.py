@@ -12,7 +12,9 @@ As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
 (:class:`~groundstation.station.commands.BlipResumer`); the resumes are counted, and so is
 the CPU time the hypervisor took from the VM during the flight (``cpu_steal_s``, from
 ``/proc/stat``): the blips measured here were the emulator's own periods running 20-80 ms
-late, at the moments of steal.
+late, at the moments of steal. Each miss is attributed with a stall probe per CPU
+(``bench.stalls``; ``probe=False`` / ``--no-probe`` turns them off): this VM's hypervisor
+reports almost no steal, but the probes see its CPUs stop.
 """
 
 from __future__ import annotations
@@ -22,9 +24,19 @@ import json
 import os
 import socket
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.stalls import (
+    Miss,
+    StallProbes,
+    attribute_misses,
+    count_causes,
+    cpu_steal_s,
+    stall_summary_of,
+)
 
 
 def run(
@@ -33,6 +45,7 @@ def run(
     controller: str = "l1_knode_mpc_int",
     dashboard: bool = False,
     pin: bool = False,
+    probe: bool = True,
 ) -> dict:
     """One benchmark flight (module docstring). ``pin``: the station on the last CPU, the
     emulator on the others (restored afterwards)."""
@@ -59,6 +72,8 @@ def run(
     )
     cpus_before = None
     emulator_cpus = None
+    probes = stalls = None
+    t_flight = 0.0
     if pin:
         if not hasattr(os, "sched_setaffinity"):
             raise SystemExit("--pin needs Linux (os.sched_setaffinity)")
@@ -72,6 +87,8 @@ def run(
     dash = None
     with tempfile.TemporaryDirectory() as tmp:
         try:
+            if probe:  # one per CPU, including any the pin took from this process
+                probes = StallProbes(Path(tmp), cpus=cpus_before).start()
             wait_for_port_owner(proc)
             station = build_station_core(cfg, online_synchronous=False)
             log = open_station_log(cfg, root=tmp, lockstep=False, online_synchronous=False)
@@ -91,7 +108,8 @@ def run(
             # As `groundstation fly` does: a hold that a mocap blip began is resumed (the
             # 2-core VM stalls for 30-80 ms now and then; see BlipResumer), counted below.
             resumer = BlipResumer(station, dash.pop_command if dash is not None else None)
-            steal0 = _cpu_steal_s()
+            steal0 = cpu_steal_s()
+            t_flight = time.monotonic()
             flight = fly_over_wire(
                 station,
                 lockstep=False,
@@ -99,17 +117,25 @@ def run(
                 on_packet=rec.on_packet,
                 command_source=resumer,
             )
-            steal = _cpu_steal_s() - steal0
+            steal = cpu_steal_s() - steal0
             log.close()
         finally:
             if dash is not None:
                 dash.stop()
             stop_process(proc)
+            if probes is not None:
+                stalls = probes.stop()
             if cpus_before is not None:
                 os.sched_setaffinity(0, cpus_before)
     lat = flight.latencies_s() * 1e3
     step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
     track = [r.command.solve_time_s for r in flight.records if r.command is not None]
+    misses = [
+        Miss(t.arrival_s, t.latency_s, t.step_wall_s)
+        for t in flight.timing
+        if t.latency_s > cfg.period_s  # nan (no pose) is not a miss
+    ]
+    attributed = attribute_misses(misses, stalls["windows"] if stalls else [], cfg.period_s)
     result = {
         "date": dt.date.today().isoformat(),
         "controller": controller,
@@ -124,6 +150,9 @@ def run(
         "step_median_ms": float(np.median(step)),
         "solve_median_ms": 1e3 * float(np.median(track)),
         "deadline_misses": flight.deadline_misses,
+        "deadline_miss_causes": count_causes(attributed) if stalls else "not attributed",
+        "deadline_miss_detail": attributed,
+        "stall_probe": None if stalls is None else stall_summary_of(stalls, t_flight),
         "blip_resumes": resumer.resumed,
         "cpu_steal_s": steal,
         "loadavg_1min": os.getloadavg()[0],
@@ -132,16 +161,6 @@ def run(
     if json_path:
         Path(json_path).write_text(json.dumps(result, indent=2))
     return result
-
-
-def _cpu_steal_s() -> float:
-    """CPU time the hypervisor took from this VM so far (all CPUs), s; nan off Linux."""
-    try:
-        with open("/proc/stat") as fh:
-            fields = fh.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
 
 
 if __name__ == "__main__":

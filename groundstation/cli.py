@@ -158,6 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the station on the last CPU and the emulator on the others (as if the "
         "vehicle were its own computer); Linux only",
     )
+    station.add_argument(
+        "--no-probe",
+        action="store_true",
+        help="no stall probes (one SCHED_FIFO sleeper per CPU that attributes the misses)",
+    )
     station.set_defaults(func=_cmd_bench_station)
     return parser
 
@@ -168,7 +173,13 @@ def _cmd_bench_station(args: argparse.Namespace) -> int:
 
     print(
         json.dumps(
-            run(args.json, duration_s=args.duration, controller=args.controller, pin=args.pin),
+            run(
+                args.json,
+                duration_s=args.duration,
+                controller=args.controller,
+                pin=args.pin,
+                probe=not args.no_probe,
+            ),
             indent=2,
         )
     )

@@ -66,6 +66,8 @@ class StepTiming:
     """Vehicle HEARTBEATs received so far."""
     rejected_input: int = 0
     """MAVLink input the station dropped so far (foreign source, malformed, unknown)."""
+    arrival_s: float = float("nan")
+    """The pose's arrival in the Zenoh callback, ``time.monotonic()``, s (nan: no pose)."""
 
 
 @dataclass
@@ -217,6 +219,7 @@ def fly_over_wire(
                 link.mode_name,
                 link.received["HEARTBEAT"],
                 sum(link.rejected.values()),
+                got.arrival_s if new else float("nan"),
             )
             if new and latency > T:
                 flight.deadline_misses += 1

@@ -1,0 +1,279 @@
+"""A machine-stall probe, and the attribution of deadline misses to the stalls it saw.
+
+    python -m bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]
+
+The probe is a sleeper in a process of its own, as ``cyclictest`` is: it sleeps to the next
+multiple of the period and records each wake-up more than ``late-ms`` after it was due, as a
+window ``[due, woke]`` on ``CLOCK_MONOTONIC`` (the clock every process shares). It asks for
+``SCHED_FIFO`` (which needs root or CAP_SYS_NICE; it says which policy it got), so no
+ordinary process, ours included, can keep it from running, and it is pinned to one CPU: a
+late wake-up under FIFO means that the CPU ran nothing of this machine's, because the
+hypervisor had taken the virtual CPU or the kernel held it. Under the normal policy a late
+wake-up can also be plain contention. On SIGTERM or SIGINT it writes ``{"policy", "cpu",
+"period_s", "late_s", "windows": [[due, woke], ...]}`` as JSON and exits. Each probe costs
+about 1000 short wake-ups a second. :class:`StallProbes` runs one per CPU.
+
+:func:`attribute_misses` (pure) compares each deadline miss, the window from a pose's arrival
+to its setpoint leaving, with those windows. The time in a miss's window during which every
+CPU stood still did not belong to the loop; if the latency without it is within the period,
+the stall explains the miss. A stall of only some CPUs explains it only if the loop was on
+one of them, which the probes cannot tell; it is reported as its own cause.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    "Miss",
+    "StallProbes",
+    "attribute_misses",
+    "count_causes",
+    "cpu_steal_s",
+    "probe",
+    "stall_summary_of",
+]
+
+
+@dataclass(frozen=True)
+class Miss:
+    """One deadline miss of the loop (monotonic clock, s)."""
+
+    arrival_s: float
+    """The pose's arrival in the Zenoh callback."""
+    latency_s: float
+    """Arrival to the setpoint leaving the socket."""
+    decide_s: float
+    """Wall time of the station's step (``StationCore.decide``) in it."""
+
+
+Intervals = list[tuple[float, float]]
+
+
+def merge(windows) -> Intervals:
+    """Sorted, disjoint intervals covering the same time as ``windows``."""
+    out: Intervals = []
+    for a, b in sorted((float(a), float(b)) for a, b in windows):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
+def intersect(x: Intervals, y: Intervals) -> Intervals:
+    """The time in both of two merged interval lists."""
+    out: Intervals = []
+    i = j = 0
+    while i < len(x) and j < len(y):
+        a, b = max(x[i][0], y[j][0]), min(x[i][1], y[j][1])
+        if a < b:
+            out.append((a, b))
+        if x[i][1] < y[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
+
+
+def overlap_s(intervals: Intervals, start: float, end: float) -> float:
+    """Time of ``[start, end]`` covered by merged ``intervals``, s."""
+    return sum(max(0.0, min(end, b) - max(start, a)) for a, b in intervals)
+
+
+def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: float) -> list[dict]:
+    """Each miss with the time machine stalls took from its window, and a cause.
+
+    ``stalls_per_cpu``: each CPU's probe windows. ``stall_all_ms`` is the time of the window
+    ``[arrival, arrival + latency]`` in which every CPU stood still, ``stall_any_ms`` that in
+    which at least one did. The cause is ``"machine stall"`` when the latency less
+    ``stall_all`` is within ``period_s``; ``"vCPU stall"`` when the latency less
+    ``stall_any`` is (the loop may have been on the stalled CPU); else ``"long step"`` when
+    the station's own step took more than half of what is left, or ``"unexplained"``.
+    """
+    per_cpu = [merge(w) for w in stalls_per_cpu]
+    union = merge(w for cpu in per_cpu for w in cpu)
+    common = per_cpu[0] if per_cpu else []
+    for cpu in per_cpu[1:]:
+        common = intersect(common, cpu)
+    out = []
+    for m in misses:
+        start, end = m.arrival_s, m.arrival_s + m.latency_s
+        stall_all, stall_any = overlap_s(common, start, end), overlap_s(union, start, end)
+        residual = m.latency_s - stall_any
+        if m.latency_s - stall_all <= period_s:
+            cause = "machine stall"
+        elif residual <= period_s:
+            cause = "vCPU stall"
+        elif m.decide_s > 0.5 * residual:
+            cause = "long step"
+        else:
+            cause = "unexplained"
+        out.append(
+            {
+                "arrival_s": round(m.arrival_s, 4),
+                "latency_ms": round(1e3 * m.latency_s, 2),
+                "decide_ms": round(1e3 * m.decide_s, 2),
+                "stall_all_ms": round(1e3 * stall_all, 2),
+                "stall_any_ms": round(1e3 * stall_any, 2),
+                "cause": cause,
+            }
+        )
+    return out
+
+
+def count_causes(attributed: list[dict]) -> dict[str, int]:
+    """How many of :func:`attribute_misses`' misses have each cause."""
+    causes: dict[str, int] = {}
+    for m in attributed:
+        causes[m["cause"]] = causes.get(m["cause"], 0) + 1
+    return causes
+
+
+def stall_summary_of(stalls: dict, t0_s: float) -> dict:
+    """What the JSON of a bench keeps of :meth:`StallProbes.stop`'s result; window starts
+    are taken from ``t0_s`` (the flight's start, monotonic clock)."""
+    union = merge(w for cpu in stalls["windows"] for w in cpu)
+    return {
+        "policy": stalls["policy"],
+        "cpus": stalls["cpus"],
+        "period_ms": 1e3 * stalls["period_s"],
+        "late_ms": 1e3 * stalls["late_s"],
+        "stalls_per_cpu": [len(w) for w in stalls["windows"]],
+        "stalled_s_per_cpu": [round(sum(b - a for a, b in w), 3) for w in stalls["windows"]],
+        "longest_ms": sorted((round(1e3 * (b - a), 1) for a, b in union), reverse=True)[:10],
+        "windows_from_start": [  # [start after t0, s; length, ms], any CPU
+            [round(a - t0_s, 3), round(1e3 * (b - a), 1)] for a, b in union
+        ],
+    }
+
+
+def cpu_steal_s() -> float:
+    """CPU time the hypervisor took from this VM so far (all CPUs), s; nan off Linux."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def probe(
+    out: Path, period_s: float = 0.001, late_s: float = 0.002, cpu: int | None = None
+) -> None:
+    """Run the probe (on ``cpu`` if given) until SIGTERM or SIGINT, then write its windows."""
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        policy = "SCHED_FIFO 50"
+    except (OSError, AttributeError):
+        policy = "SCHED_OTHER (SCHED_FIFO not permitted)"
+    stopping = False
+
+    def stop(*_):
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    windows: list[list[float]] = []
+    due = time.monotonic()
+    while not stopping:
+        due += period_s
+        delay = due - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        woke = time.monotonic()
+        if woke - due > late_s:
+            windows.append([round(due, 6), round(woke, 6)])
+            due = woke  # no catch-up burst after a stall
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(
+        json.dumps(
+            {
+                "policy": policy,
+                "cpu": cpu,
+                "period_s": period_s,
+                "late_s": late_s,
+                "windows": windows,
+            }
+        )
+    )
+    tmp.replace(out)  # a reader never sees half a file
+
+
+class StallProbes:
+    """One probe per CPU as child processes: ``start()``, then ``stop()`` returns
+    ``{"policy", "period_s", "late_s", "cpus": [cpu, ...], "windows": [per cpu]}``."""
+
+    def __init__(
+        self, out_dir: Path, cpus=None, period_s: float = 0.001, late_s: float = 0.002
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        self.cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+        self.period_s, self.late_s = period_s, late_s
+        self.procs: list[subprocess.Popen] = []
+
+    def _out(self, cpu: int) -> Path:
+        return self.out_dir / f"stalls_cpu{cpu}.json"
+
+    def start(self) -> StallProbes:
+        root = Path(__file__).resolve().parent.parent
+        for cpu in self.cpus:
+            args = [
+                sys.executable, "-m", "bench.stalls", "--out", str(self._out(cpu)),
+                "--cpu", str(cpu), "--period-ms", repr(1e3 * self.period_s),
+                "--late-ms", repr(1e3 * self.late_s),
+            ]  # fmt: skip
+            self.procs.append(subprocess.Popen(args, cwd=root))
+        return self
+
+    def stop(self, timeout_s: float = 10.0) -> dict:
+        if not self.procs:
+            raise RuntimeError("StallProbes.start() first")
+        for proc in self.procs:
+            proc.send_signal(signal.SIGTERM)
+        results = []
+        for cpu, proc in zip(self.cpus, self.procs, strict=True):
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                raise RuntimeError(f"the stall probe on CPU {cpu} did not stop") from None
+            if proc.returncode != 0 or not self._out(cpu).exists():
+                raise RuntimeError(f"the stall probe on CPU {cpu} failed (exit {proc.returncode})")
+            results.append(json.loads(self._out(cpu).read_text()))
+        self.procs = []
+        return {
+            "policy": sorted({r["policy"] for r in results}),
+            "period_s": self.period_s,
+            "late_s": self.late_s,
+            "cpus": self.cpus,
+            "windows": [r["windows"] for r in results],
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="JSON file written on SIGTERM/SIGINT")
+    p.add_argument("--cpu", type=int, help="pin the probe to this CPU")
+    p.add_argument("--period-ms", type=float, default=1.0, help="sleep period, ms")
+    p.add_argument("--late-ms", type=float, default=2.0, help="record wake-ups later than this")
+    args = p.parse_args(argv)
+    if not (args.period_ms > 0 and args.late_ms > 0):
+        p.error("--period-ms and --late-ms must be positive")
+    probe(Path(args.out), 1e-3 * args.period_ms, 1e-3 * args.late_ms, args.cpu)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
