@@ -1,11 +1,13 @@
 """Soak: a long realtime flight with mocap dropouts, the station logging as always.
 
     python -m bench.soak [--duration 600] [--controller NAME] [--dropout 0.01]
+                         [--jitter-ms 5] [--no-probe] [--tracemalloc]
                          [--json FILE] [--keep-log DIR]
 
 The emulator (``firmware-sim``) runs as a child process in realtime with
-``[mocap] dropout_probability`` (1 % by default; the emulator has a constant mocap latency
-and no jitter model, so the only jitter is the shared machine's own); the station flies
+``[mocap] dropout_probability`` (1 % by default) and ``latency_jitter_s`` (each pose
+delayed by a further uniform 0-5 ms by default, order kept; a choice: half the period, more
+than a wired Vicon's jitter); the station flies
 ``duration`` seconds of the paper's 1 m circle at 0.4 m/s with ``fly_over_wire`` and
 records the run with the logbook (``open_station_log`` + ``StationRecorder``), keeping no
 records in memory itself (``keep_records=False``).
@@ -21,7 +23,18 @@ an operator would; holds and resumes are counted. Reported (JSON, default
   and the station's growth rate after the first minute;
 * log completeness: steps flown against steps and inputs in the MCAP read back with
   ``open_run`` (and its problems), poses logged, tlog packets handed over against read back;
-* mocap: samples lost on the way (the watchdog's sequence gaps), rejects, holds.
+* mocap: samples lost on the way (the watchdog's sequence gaps), rejects, holds;
+* each deadline miss, attributed (``bench.stalls``): a stall probe per CPU runs alongside,
+  each its own ``SCHED_FIFO`` process pinned to its CPU. A miss whose latency, less the time
+  inside it in which every CPU stood still, is within the period is a ``machine stall``
+  (less the time any CPU stood still: a ``vCPU stall``). Also the probes' stall windows,
+  and the steal time the kernel reports (``/proc/stat``; this VM's hypervisor reports
+  almost none, though the probes see it stop).
+
+``--tracemalloc`` is a diagnostic run: Python's allocations are traced from the start, and
+the lines whose live memory grew most from the first minute to the end are reported
+(``memory_growth_by_line``). Tracing slows every allocation and each snapshot stops the loop
+for a moment, so that run's latencies are not the soak's.
 """
 
 from __future__ import annotations
@@ -35,10 +48,20 @@ import socket
 import sys
 import tempfile
 import time
+import tracemalloc
 from array import array
 from pathlib import Path
 
 import numpy as np
+
+from bench.stalls import (
+    Miss,
+    StallProbes,
+    attribute_misses,
+    count_causes,
+    cpu_steal_s,
+    stall_summary_of,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -106,6 +129,9 @@ def run(
     *,
     controller: str | None = None,
     dropout_probability: float = 0.01,
+    jitter_s: float = 0.005,
+    stall_probe: bool = True,
+    trace_memory: bool = False,
     json_path: str | Path | None = None,
     keep_log: str | Path | None = None,
 ) -> dict:
@@ -138,25 +164,36 @@ def run(
     )
     tmp = Path(tempfile.mkdtemp(prefix="soak_"))
     emu_cfg = tmp / "emulator.toml"
-    emu_cfg.write_text(f"[mocap]\ndropout_probability = {dropout_probability!r}\n")
+    emu_cfg.write_text(
+        f"[mocap]\ndropout_probability = {dropout_probability!r}\nlatency_jitter_s = {jitter_s!r}\n"
+    )
+    misses: list[Miss] = []
+    probe = stalls = None
     proc = start_emulator(mport, zport, config=str(emu_cfg), log_path=tmp / "emulator.log")
     memory: list[dict] = []
     latencies = array("d")
     packets = 0
     poses_used = 0
     load_start = os.getloadavg()
+    steal0 = cpu_steal_s()
+    period_s = cfg.period_s
     station = runlog = None
     op = Operator(cfg.watchdog.stale_after_s)
     t0 = time.monotonic()
     next_sample_s = t0
 
+    snapshots = {}
+
     def sample(label: str) -> None:
+        if trace_memory and label in ("minute 1", "end"):
+            snapshots[label] = tracemalloc.take_snapshot()
         memory.append(
             {
                 "t_s": round(time.monotonic() - t0, 1),
                 "label": label,
                 "station_rss_mb": round(rss_mb(), 1),
                 "emulator_rss_mb": round(rss_mb(proc.pid), 1),
+                "cpu_steal_s": round(cpu_steal_s() - steal0, 2),
             }
         )
 
@@ -168,6 +205,8 @@ def run(
             poses_used += 1
         if timing.latency_s == timing.latency_s:  # not nan: a pose came this step
             latencies.append(timing.latency_s)
+            if timing.latency_s > period_s:
+                misses.append(Miss(timing.arrival_s, timing.latency_s, timing.step_wall_s))
         if time.monotonic() >= next_sample_s:
             sample("start" if not memory else f"minute {len(memory)}")
             next_sample_s += 60.0
@@ -177,12 +216,17 @@ def run(
         packets += 1
         recorder.on_packet(buf)
 
+    if trace_memory:
+        tracemalloc.start()
     try:
+        if stall_probe:
+            probe = StallProbes(tmp).start()
         wait_for_port_owner(proc)
         station = build_station_core(cfg, online_synchronous=False)
         runlog = open_station_log(
             cfg, root=tmp / "logs", lockstep=False, online_synchronous=False,
-            extra={"bench": "soak", "dropout_probability": dropout_probability},
+            extra={"bench": "soak", "dropout_probability": dropout_probability,
+                   "latency_jitter_s": jitter_s},
         )  # fmt: skip
         recorder = StationRecorder(runlog, cfg.mocap_body)
         t0 = next_sample_s = time.monotonic()
@@ -201,6 +245,7 @@ def run(
         wall_s = time.monotonic() - t0
     finally:
         stop_process(proc)
+        stalls = probe.stop() if probe is not None else None
         if station is not None:
             station.controller.close()
     diag = station.controller.mpc.diagnostics
@@ -222,15 +267,20 @@ def run(
     if len(minutes) >= 2:  # after the first minute (imports, caches, first allocations)
         t = np.array([m["t_s"] for m in minutes]) / 60.0
         growth = float(np.polyfit(t, [m["station_rss_mb"] for m in minutes], 1)[0])
+    attributed = attribute_misses(misses, stalls["windows"] if stalls else [], period_s)
+    stall_summary = None if stalls is None else stall_summary_of(stalls, t0)
     result = {
         "date": dt.date.today().isoformat(),
         "command": f"python -m bench.soak --duration {duration_s:g} --dropout "
-        f"{dropout_probability:g}" + (f" --controller {controller}" if controller else ""),
+        f"{dropout_probability:g} --jitter-ms {1e3 * jitter_s:g}"
+        + (f" --controller {controller}" if controller else "")
+        + ("" if stall_probe else " --no-probe")
+        + (" --tracemalloc" if trace_memory else ""),
         "controller": cfg.controller,
         "trajectory_duration_s": duration_s,
         "wall_s": round(wall_s, 1),
         "mocap_dropout_probability": dropout_probability,
-        "mocap_jitter": "none modelled (constant latency only); the machine's own scheduling",
+        "mocap_latency_jitter_s": jitter_s,
         "load_average_start": [round(x, 2) for x in load_start],
         "load_average_end": [round(x, 2) for x in os.getloadavg()],
         "final_phase": None if last is None else last.phase,
@@ -241,6 +291,10 @@ def run(
         "latency_max_ms": float(np.max(lat_ms)),
         "deadline_misses": flight.deadline_misses,
         "deadline_miss_fraction": flight.deadline_misses / max(len(lat_ms), 1),
+        "deadline_miss_causes": count_causes(attributed) if stalls else "not attributed",
+        "deadline_miss_detail": attributed,
+        "stall_probe": stall_summary,
+        "cpu_steal_s": round(cpu_steal_s() - steal0, 2),
         "mpc_budget_ms": 1e3 * station.controller.mpc.config.budget_s,
         "mpc_overruns": diag.n_overruns,
         "mpc_failures": diag.n_failures,
@@ -256,6 +310,7 @@ def run(
         "phase_entries": op.phases,
         "memory": memory,
         "station_rss_growth_mb_per_min": growth,
+        "memory_growth_by_line": _growth_by_line(snapshots) if trace_memory else None,
         "log": {
             "steps_flown": flight.steps,
             "steps_logged": steps_logged,
@@ -283,18 +338,57 @@ def run(
     return result
 
 
+def _growth_by_line(snapshots: dict, top: int = 15) -> dict | None:
+    """Python allocations still live at the end that were not at minute 1, by source line."""
+    tracemalloc.stop()
+    if len(snapshots) < 2:
+        return None  # a flight shorter than a minute
+    keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    first = snapshots["minute 1"].filter_traces(keep)
+    stats = snapshots["end"].filter_traces(keep).compare_to(first, "lineno")
+    return {
+        "total_kib": round(sum(st.size_diff for st in stats) / 1024, 1),
+        "top": [
+            {
+                "where": f"{st.traceback[0].filename}:{st.traceback[0].lineno}",
+                "size_diff_kib": round(st.size_diff / 1024, 1),
+                "count_diff": st.count_diff,
+            }
+            for st in sorted(stats, key=lambda st: -st.size_diff)[:top]
+        ],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=600.0, help="trajectory length, s")
     p.add_argument("--controller", help="station controller (default: the station config's)")
     p.add_argument("--dropout", type=float, default=0.01, help="mocap dropout probability")
+    p.add_argument(
+        "--jitter-ms", type=float, default=5.0, help="mocap latency jitter (uniform 0..this), ms"
+    )
+    p.add_argument(
+        "--no-probe", action="store_true", help="no stall probe (misses are not attributed)"
+    )
+    p.add_argument(
+        "--tracemalloc", action="store_true", help="diagnostic: memory growth by source line"
+    )
     p.add_argument("--json", help="results file (default bench/results/soak_<date>.json)")
     p.add_argument("--keep-log", help="copy the run directory and emulator log here")
     args = p.parse_args(argv)
+    if not 0 <= args.dropout < 1:
+        p.error(f"--dropout must be in [0, 1), got {args.dropout}")
+    if not args.jitter_ms >= 0:
+        p.error(f"--jitter-ms must be >= 0, got {args.jitter_ms}")
+    if not args.duration > 0:
+        p.error(f"--duration must be positive, got {args.duration}")
     r = run(
         args.duration,
         controller=args.controller,
         dropout_probability=args.dropout,
+        jitter_s=1e-3 * args.jitter_ms,
+        stall_probe=not args.no_probe,
+        trace_memory=args.tracemalloc,
         json_path=args.json,
         keep_log=args.keep_log,
     )
@@ -304,7 +398,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{r['final_phase']}, landed {r['landed']}\n"
         f"latency median {r['latency_median_ms']:.2f} ms, p99 {r['latency_p99_ms']:.2f} ms, "
         f"max {r['latency_max_ms']:.1f} ms; deadline misses {r['deadline_misses']} "
-        f"({100 * r['deadline_miss_fraction']:.3f} %); MPC overruns {r['mpc_overruns']}\n"
+        f"({100 * r['deadline_miss_fraction']:.3f} %; causes {r['deadline_miss_causes']}); "
+        f"MPC overruns {r['mpc_overruns']}\n"
         f"station RSS {mem[0]['station_rss_mb']} -> {mem[-1]['station_rss_mb']} MiB "
         f"(growth after minute 1: {r['station_rss_growth_mb_per_min']:.2f} MiB/min); "
         f"emulator {mem[0]['emulator_rss_mb']} -> {mem[-1]['emulator_rss_mb']} MiB\n"
