@@ -141,6 +141,44 @@ def _short_config(controller: str, duration_s: float = 4.0):
     return dataclasses.replace(c, controller=controller, mission=mission)
 
 
+def test_mission_clock_is_measurement_time_not_a_step_count():
+    """Jittered arrivals, steps taken without a pose and a dropout leave the mission clock on
+    the poses' stamps: it moves by their difference, exact whole periods on a 100 Hz grid,
+    the stamp difference itself off it (a 120 Hz mocap)."""
+    core = build_station_core(_short_config("mpc", duration_s=10.0))
+    q = np.array([1.0, 0, 0, 0])
+    rng = np.random.default_rng(0)
+    expected_steps = 0
+    stamps = [k * 0.01 for k in range(40) if k != 17]  # one dropout
+    rec = None
+    for stamp in stamps:
+        arrival = stamp + 0.005 * rng.random()
+        rec = core.step(StationInputs(arrival, PoseSample(stamp, np.zeros(3), q), arrival))
+        assert rec.command is not None
+        assert rec.mission_t_s == pytest.approx(stamp, abs=1e-12)
+        expected_steps += 1
+        if stamp in (0.05, 0.2, 0.3):  # overdue: a step with no pose, which moves nothing
+            rec = core.step(StationInputs(arrival + 0.004))
+            assert rec.command is not None and rec.mission_t_s == pytest.approx(stamp, abs=1e-12)
+    # Exactly a whole number of periods: the sum is of 0.01 and 0.02 terms, on the table grid.
+    assert rec.mission_t_s == pytest.approx(0.39, abs=1e-12)
+    idx = rec.mission_t_s / 0.01
+    assert abs(idx - round(idx)) < 1e-9
+    # 120 Hz stamps: the clock follows them, not the 10 ms period.
+    core = build_station_core(_short_config("mpc", duration_s=10.0))
+    for k in range(60):
+        t = k / 120
+        rec = core.step(StationInputs(t + 0.002, PoseSample(t, np.zeros(3), q), t + 0.002))
+    assert rec.mission_t_s == pytest.approx(59 / 120, abs=1e-9)
+    # Lockstep (a pose every period): one period a step, summed exactly as before.
+    core = build_station_core(_short_config("mpc", duration_s=10.0))
+    total = 0.0
+    for k in range(30):
+        rec = core.step(StationInputs(k * 0.01, PoseSample(k * 0.01, np.zeros(3), q)))
+        assert rec.mission_t_s == total
+        total += 0.01
+
+
 def test_core_holds_on_stale_mocap_lands_and_resumes_only_on_command():
     core = build_station_core(_short_config("l1_mpc"))
     q = np.array([1.0, 0, 0, 0])

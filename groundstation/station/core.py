@@ -10,7 +10,12 @@ step when ``online_synchronous``), which is what replay checks.
 Phases:
 
 ``track``
-    The mission clock runs; the controller tracks the mission reference.
+    The mission clock runs; the controller tracks the mission reference. The clock is
+    measurement time: it moves by the stamp difference of consecutive poses (a whole
+    number of periods, kept exact, when the stamps are a period's multiple apart, as
+    mocap frames are), so the reference belongs to the state it is compared with. A pose
+    that arrives late (jitter), a step taken without a pose, or a dropout does not make the
+    mission run fast or slow; in lockstep it moves one period a step.
 ``hold``
     Mocap went stale (or the operator asked): the mission clock stops. While mocap is stale
     the setpoint is zero acceleration (level, hover thrust: the firmware's own hover); once
@@ -134,6 +139,7 @@ class StationCore:
         self._landing_requested = False
         self._hold_since_s = 0.0
         self._next_reference: tuple[float, tuple] | None = None
+        self._mission_stamp_s: float | None = None  # the last tracked step's pose stamp
         self._pending: tuple | None = None  # decided, not yet finished (decide/finish)
         self.steps = 0
 
@@ -157,7 +163,11 @@ class StationCore:
         calls this after sending a setpoint, in the time it would spend waiting for the next
         pose; the next step computes exactly the same numbers with or without it."""
         if self.mission is not None and self._hold_at is None and not self.finished:
-            self._next_reference = (self.mission_t_s, self._reference(self.mission_t_s))
+            # The next pose, a period on, moves the mission clock one period (if tracking).
+            t_next = self.mission_t_s
+            if self._mission_stamp_s is not None:
+                t_next += self.config.period_s
+            self._next_reference = (t_next, self._reference(t_next))
 
     def _accel_for_estimator(self, inp: StationInputs, q_wxyz: np.ndarray) -> np.ndarray:
         e = self.config.estimator
@@ -216,6 +226,9 @@ class StationCore:
         cmd, setpoint = None, None
         p_ref = v_ref = np.full(3, np.nan)
         a_ref = np.full(3, np.nan)
+        if self.phase == "track" and inp.pose is not None and self._mission_stamp_s is not None:
+            self.mission_t_s += self._measurement_time_s(inp.pose.stamp_s - self._mission_stamp_s)
+            self._mission_stamp_s = inp.pose.stamp_s
         if self.phase in ("track", "hold") and self.mission is not None and not stale:
             if self.phase == "track" and self.mission_t_s >= self.mission.end_s:
                 self.phase = "done"
@@ -258,8 +271,19 @@ class StationCore:
             command=cmd,
         )
         if self.phase == "track" and cmd is not None:
-            self.mission_t_s += self.config.period_s
+            if self._mission_stamp_s is None:  # tracking (re)starts: the clock runs from here
+                self._mission_stamp_s = self._pose.stamp_s
+        else:
+            self._mission_stamp_s = None  # held, landing or done: the clock stops
         return record
+
+    def _measurement_time_s(self, dt_s: float) -> float:
+        """Mission time for a stamp difference: a whole number of periods exactly when it is
+        one to within a microsecond (no rounding builds up, and the reference stays on the
+        mission table's grid), else the difference itself."""
+        T = self.config.period_s
+        n = round(dt_s / T)
+        return n * T if abs(dt_s - n * T) < 1e-6 else dt_s
 
     def _enter_hold(self) -> None:
         self.phase = "hold"

@@ -5,8 +5,10 @@ Per step: take the newest mocap pose (and the newest IMU sample), run
 *latency* from the pose's arrival (inside the Zenoh callback) to its setpoint leaving the
 socket, and a *deadline miss* is a latency above one control period.
 
-Realtime: the loop wakes on every new pose, or after one period without one (so the
-watchdog can see staleness); the station clock is ``time.monotonic``.
+Realtime: the loop wakes on every new pose, or when the next pose is overdue: half a period
+(``POSE_GRACE_PERIODS``) after it was due, a period after the one before (so the watchdog
+can see staleness, and a pose that is merely late, mocap jitter of up to half a period,
+does not cost a step of its own); the station clock is ``time.monotonic``.
 
 Lockstep (the emulator's ``--lockstep`` protocol, :mod:`firmware_sim.emulator`): the station
 clock is the simulation time. After setpoint k the loop waits for the pose stamped
@@ -44,6 +46,9 @@ from groundstation.station.core import ImuSample, StationCore, StationInputs, St
 __all__ = ["LinkError", "StepTiming", "WireFlight", "fly_over_wire"]
 
 log = logging.getLogger("groundstation")
+
+#: How late, in periods, a realtime pose may be before the loop steps without it.
+POSE_GRACE_PERIODS = 0.5
 
 
 class LinkError(RuntimeError):
@@ -144,6 +149,7 @@ def fly_over_wire(
         last_stamp = None
         t_base, k_base = got.pose.stamp_s, 0
         t_sim = t_base
+        next_pose_due_s = got.arrival_s + T  # realtime: monotonic time the next pose is due
         k = 0
         engaged = False
         prev_phase = None
@@ -159,12 +165,20 @@ def fly_over_wire(
                     _wait_imu(link, t_sim, 0.05)
                 t_now = t_sim
             else:
-                got = mocap.wait_newer(last_stamp, T)
-                t_now = time.monotonic() - t0_wall
+                wait_s = next_pose_due_s + POSE_GRACE_PERIODS * T - time.monotonic()
+                got = mocap.wait_newer(last_stamp, max(0.0, wait_s))
+                woke_s = time.monotonic()
+                t_now = woke_s - t0_wall
             new = got is not None and (last_stamp is None or got.pose.stamp_s > last_stamp)
             pose = got.pose if new else None
             if new:
                 last_stamp = got.pose.stamp_s
+                next_pose_due_s = got.arrival_s + T
+            elif not lockstep:
+                # Overdue: expect the one after a period later; after a stall of this
+                # process, a period from now (no burst of steps to catch up).
+                grace_s = POSE_GRACE_PERIODS * T
+                next_pose_due_s = max(next_pose_due_s, woke_s - grace_s) + T
             imu = link.imu
             if imu is not None and lockstep:
                 imu = ImuSample(t_now, imu.specific_force_body_mps2, imu.gyro_body_radps)
