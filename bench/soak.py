@@ -206,7 +206,9 @@ def run(
         if timing.latency_s == timing.latency_s:  # not nan: a pose came this step
             latencies.append(timing.latency_s)
             if timing.latency_s > period_s:
-                misses.append(Miss(timing.arrival_s, timing.latency_s, timing.step_wall_s))
+                misses.append(
+                    Miss(timing.arrival_s, timing.latency_s, timing.step_wall_s, timing.step_cpu_s)
+                )
         if time.monotonic() >= next_sample_s:
             sample("start" if not memory else f"minute {len(memory)}")
             next_sample_s += 60.0

@@ -53,6 +53,8 @@ class Miss:
     """Arrival to the setpoint leaving the socket."""
     decide_s: float
     """Wall time of the station's step (``StationCore.decide``) in it."""
+    decide_cpu_s: float = float("nan")
+    """CPU time of the loop's thread in that step."""
 
 
 Intervals = list[tuple[float, float]]
@@ -96,8 +98,10 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
     ``[arrival, arrival + latency]`` in which every CPU stood still, ``stall_any_ms`` that in
     which at least one did. The cause is ``"machine stall"`` when the latency less
     ``stall_all`` is within ``period_s``; ``"vCPU stall"`` when the latency less
-    ``stall_any`` is (the loop may have been on the stalled CPU); else ``"long step"`` when
-    the station's own step took more than half of what is left, or ``"unexplained"``.
+    ``stall_any`` is (the loop may have been on the stalled CPU); else, when the station's
+    own step took more than half of what is left, ``"long step, computing"`` if the loop's
+    thread had the CPU for at least half of the step and ``"long step, off CPU"`` if not
+    (it waited for a CPU or for the GIL); else ``"unexplained"``.
     """
     per_cpu = [merge(w) for w in stalls_per_cpu]
     union = merge(w for cpu in per_cpu for w in cpu)
@@ -114,7 +118,8 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
         elif residual <= period_s:
             cause = "vCPU stall"
         elif m.decide_s > 0.5 * residual:
-            cause = "long step"
+            computing = m.decide_cpu_s >= 0.5 * m.decide_s  # nan (not measured): off CPU
+            cause = "long step, computing" if computing else "long step, off CPU"
         else:
             cause = "unexplained"
         out.append(
@@ -122,6 +127,7 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
                 "arrival_s": round(m.arrival_s, 4),
                 "latency_ms": round(1e3 * m.latency_s, 2),
                 "decide_ms": round(1e3 * m.decide_s, 2),
+                "decide_cpu_ms": round(1e3 * m.decide_cpu_s, 2),
                 "stall_all_ms": round(1e3 * stall_all, 2),
                 "stall_any_ms": round(1e3 * stall_any, 2),
                 "cause": cause,

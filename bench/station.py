@@ -131,7 +131,7 @@ def run(
     step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
     track = [r.command.solve_time_s for r in flight.records if r.command is not None]
     misses = [
-        Miss(t.arrival_s, t.latency_s, t.step_wall_s)
+        Miss(t.arrival_s, t.latency_s, t.step_wall_s, t.step_cpu_s)
         for t in flight.timing
         if t.latency_s > cfg.period_s  # nan (no pose) is not a miss
     ]

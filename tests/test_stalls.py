@@ -27,7 +27,8 @@ def test_attribution_by_the_time_the_machine_stood_still():
         Miss(99.999, 0.016, 0.001),  # both stalled 6 ms of it: 10 ms left -> machine stall
         Miss(99.999, 0.018, 0.001),  # 12 ms left after both; 9 ms after any: vCPU stall
         Miss(200.000, 0.030, 0.002),  # only CPU 0 stalled, 15 ms: 15 ms left, short step
-        Miss(400.000, 0.012, 0.011),  # no stall; the step itself took 11 ms
+        Miss(400.000, 0.012, 0.011, 0.0105),  # no stall; the step computed for 11 ms
+        Miss(500.000, 0.012, 0.011, 0.001),  # no stall; an 11 ms step, 1 ms on the CPU
         Miss(300.005, 0.020, 0.0005),  # CPU 1 only, 15 ms of it: 5 ms left -> vCPU stall
     ]
     got = attribute_misses(misses, stalls, T)
@@ -35,7 +36,8 @@ def test_attribution_by_the_time_the_machine_stood_still():
         "machine stall",
         "vCPU stall",
         "unexplained",
-        "long step",
+        "long step, computing",
+        "long step, off CPU",
         "vCPU stall",
     ]
     assert got[0]["stall_all_ms"] == pytest.approx(6.0) and got[0]["stall_any_ms"] == 9.0

@@ -73,6 +73,9 @@ class StepTiming:
     """MAVLink input the station dropped so far (foreign source, malformed, unknown)."""
     arrival_s: float = float("nan")
     """The pose's arrival in the Zenoh callback, ``time.monotonic()``, s (nan: no pose)."""
+    step_cpu_s: float = float("nan")
+    """CPU time the loop's thread spent in :meth:`StationCore.decide`, s (far below
+    ``step_wall_s``: the thread was off the CPU, waiting for it or for the GIL)."""
 
 
 @dataclass
@@ -193,9 +196,9 @@ def fly_over_wire(
             if stop.is_set() and station.phase not in ("land", "done"):
                 command = "land"
             inp = StationInputs(t_now, pose, arrival, imu, command)
-            w0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.thread_time()
             setpoint = station.decide(inp)  # the step's time-critical half
-            step_wall = time.perf_counter() - w0
+            step_wall, step_cpu = time.perf_counter() - w0, time.thread_time() - c0
             if setpoint is not None:
                 if not engaged:
                     link.arm()
@@ -234,6 +237,7 @@ def fly_over_wire(
                 link.received["HEARTBEAT"],
                 sum(link.rejected.values()),
                 got.arrival_s if new else float("nan"),
+                step_cpu,
             )
             if new and latency > T:
                 flight.deadline_misses += 1
