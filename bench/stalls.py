@@ -1,6 +1,7 @@
 """A machine-stall probe, and the attribution of deadline misses to the stalls it saw.
 
-    python -m bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]
+    python -m bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]   # one probe
+    python -m bench.stalls --baseline 60 [--json FILE]   # a probe per CPU alone, summarised
 
 The probe is a sleeper in a process of its own, as ``cyclictest`` is: it sleeps to the next
 multiple of the period and records each wake-up more than ``late-ms`` after it was due, as a
@@ -268,15 +269,57 @@ class StallProbes:
         }
 
 
+def baseline(duration_s: float, json_path: str | Path | None = None) -> dict:
+    """The machine's own stalls: the probes alone, one per CPU, for ``duration_s``."""
+    import datetime as dt
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        probes = StallProbes(Path(tmp)).start()
+        t0 = time.monotonic()
+        try:
+            time.sleep(duration_s)
+        finally:
+            stalls = probes.stop()
+    per_cpu = [merge(w) for w in stalls["windows"]]
+    common = per_cpu[0]
+    for cpu in per_cpu[1:]:
+        common = intersect(common, cpu)
+    minutes = duration_s / 60.0
+    result = {
+        "date": dt.date.today().isoformat(),
+        "command": f"python -m bench.stalls --baseline {duration_s:g}",
+        "duration_s": duration_s,
+        "load_average_end": [round(x, 2) for x in os.getloadavg()],
+        "stalls_per_min_per_cpu": [round(len(w) / minutes, 1) for w in per_cpu],
+        "all_cpus_stalled_s": round(sum(b - a for a, b in common), 3),
+        **stall_summary_of(stalls, t0),
+    }
+    if json_path:
+        Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, help="JSON file written on SIGTERM/SIGINT")
-    p.add_argument("--cpu", type=int, help="pin the probe to this CPU")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--out", help="probe mode: JSON file written on SIGTERM/SIGINT")
+    mode.add_argument(
+        "--baseline", type=float, metavar="S", help="run a probe per CPU alone for S seconds"
+    )
+    p.add_argument("--cpu", type=int, help="probe mode: pin the probe to this CPU")
+    p.add_argument("--json", help="baseline mode: write the summary here too")
     p.add_argument("--period-ms", type=float, default=1.0, help="sleep period, ms")
     p.add_argument("--late-ms", type=float, default=2.0, help="record wake-ups later than this")
     args = p.parse_args(argv)
     if not (args.period_ms > 0 and args.late_ms > 0):
         p.error("--period-ms and --late-ms must be positive")
+    if args.baseline is not None:
+        if not args.baseline > 0:
+            p.error(f"--baseline must be positive, got {args.baseline}")
+        r = baseline(args.baseline, args.json)
+        print(json.dumps({k: v for k, v in r.items() if k != "windows_from_start"}, indent=2))
+        return 0
     probe(Path(args.out), 1e-3 * args.period_ms, 1e-3 * args.late_ms, args.cpu)
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -75,3 +76,21 @@ def test_probe_sees_its_own_process_stopped(tmp_path):
 def test_stop_before_start_is_an_error(tmp_path):
     with pytest.raises(RuntimeError, match="start"):
         StallProbes(tmp_path).stop()
+
+
+def test_baseline_runs_a_probe_per_cpu_and_refuses_bad_arguments(tmp_path, capsys):
+    from bench import stalls
+
+    out = tmp_path / "b.json"
+    r = stalls.baseline(1.0, out)
+    cpus = sorted(os.sched_getaffinity(0))
+    assert r["cpus"] == cpus and len(r["stalls_per_min_per_cpu"]) == len(cpus)
+    assert 0.0 <= r["all_cpus_stalled_s"] <= min(r["stalled_s_per_cpu"]) + 1e-9
+    assert json.loads(out.read_text())["duration_s"] == 1.0
+    for argv, name in ((["--baseline", "0"], "--baseline"), (["--out", "x", "--late-ms", "0"],
+                       "--late-ms")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            stalls.main(argv)
+        assert name in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one mode or the other
+        stalls.main(["--out", "x", "--baseline", "1"])
