@@ -60,6 +60,7 @@ from bench.stalls import (
     attribute_misses,
     count_causes,
     cpu_steal_s,
+    merge,
     stall_summary_of,
 )
 
@@ -101,7 +102,12 @@ class Operator:
         if rec.mocap_age_s > self.stale_after_s:
             gap_ms = 0.0 if last is None else 1e3 * (rec.t_s - last.t_s)
             if self._outage is None:
-                self._outage = {"t_s": round(rec.t_s, 3), "max_age_ms": 0.0, "max_step_gap_ms": 0.0}
+                self._outage = {
+                    "t_s": round(rec.t_s, 3),
+                    "max_age_ms": 0.0,
+                    "max_step_gap_ms": 0.0,
+                    "monotonic_s": time.monotonic(),  # to compare with the stall probes
+                }
             o = self._outage
             o["max_age_ms"] = round(max(o["max_age_ms"], 1e3 * rec.mocap_age_s), 1)
             o["max_step_gap_ms"] = round(max(o["max_step_gap_ms"], gap_ms), 1)
@@ -269,6 +275,15 @@ def run(
     if len(minutes) >= 2:  # after the first minute (imports, caches, first allocations)
         t = np.array([m["t_s"] for m in minutes]) / 60.0
         growth = float(np.polyfit(t, [m["station_rss_mb"] for m in minutes], 1)[0])
+    outages = op.finish()
+    if stalls is not None:  # the longest stall of any CPU in each episode's last 0.5 s
+        union = merge(w for cpu in stalls["windows"] for w in cpu)
+        for o in outages:
+            t = o["monotonic_s"]
+            near = [b - a for a, b in union if a <= t and b >= t - 0.5]
+            o["probe_stall_ms"] = round(1e3 * max(near, default=0.0), 1)
+    for o in outages:
+        del o["monotonic_s"]
     attributed = attribute_misses(misses, stalls["windows"] if stalls else [], period_s)
     stall_summary = None if stalls is None else stall_summary_of(stalls, t0)
     result = {
@@ -305,8 +320,11 @@ def run(
         "mocap_sequence_gaps": None if last is None else last.mocap_gaps,
         "mocap_rejected": flight.mocap_rejected,
         "link_rejected": flight.link_counters,
-        "stale_episodes": len(op.finish()),
-        "longest_stale_episodes": sorted(op.outages, key=lambda o: -o["max_age_ms"])[:10],
+        "stale_episodes": len(outages),
+        "stale_episodes_with_a_probe_stall_over_a_period": None
+        if stalls is None
+        else sum(o["probe_stall_ms"] >= 1e3 * period_s for o in outages),
+        "longest_stale_episodes": sorted(outages, key=lambda o: -o["max_age_ms"])[:10],
         "holds": op.holds,
         "operator_resumes": op.resumes,
         "phase_entries": op.phases,

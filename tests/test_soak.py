@@ -29,6 +29,8 @@ def test_short_soak_logs_every_step_and_attributes_every_miss(tmp_path):
     assert sum(r["deadline_miss_causes"].values()) == r["deadline_misses"]
     probe = r["stall_probe"]
     assert len(probe["stalls_per_cpu"]) == len(probe["cpus"]) >= 1
+    assert 0 <= r["stale_episodes_with_a_probe_stall_over_a_period"] <= r["stale_episodes"]
+    assert all("probe_stall_ms" in o for o in r["longest_stale_episodes"])
     assert r["memory"][0]["label"] == "start" and r["memory"][-1]["label"] == "end"
 
 
