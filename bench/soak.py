@@ -57,10 +57,10 @@ import numpy as np
 from bench.stalls import (
     Miss,
     StallProbes,
+    any_stalled,
     attribute_misses,
     count_causes,
     cpu_steal_s,
-    merge,
     stall_summary_of,
 )
 
@@ -277,7 +277,7 @@ def run(
         growth = float(np.polyfit(t, [m["station_rss_mb"] for m in minutes], 1)[0])
     outages = op.finish()
     if stalls is not None:  # the longest stall of any CPU in each episode's last 0.5 s
-        union = merge(w for cpu in stalls["windows"] for w in cpu)
+        union = any_stalled(stalls["windows"])
         for o in outages:
             t = o["monotonic_s"]
             near = [b - a for a, b in union if a <= t and b >= t - 0.5]

@@ -30,12 +30,15 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 __all__ = [
     "Miss",
     "StallProbes",
+    "all_stalled",
+    "any_stalled",
     "attribute_misses",
     "count_causes",
     "cpu_steal_s",
@@ -87,6 +90,20 @@ def intersect(x: Intervals, y: Intervals) -> Intervals:
     return out
 
 
+def any_stalled(stalls_per_cpu) -> Intervals:
+    """The time at least one CPU stood still (merged)."""
+    return merge(w for cpu in stalls_per_cpu for w in cpu)
+
+
+def all_stalled(stalls_per_cpu) -> Intervals:
+    """The time every CPU stood still (merged; none without probes)."""
+    per_cpu = [merge(w) for w in stalls_per_cpu]
+    common = per_cpu[0] if per_cpu else []
+    for cpu in per_cpu[1:]:
+        common = intersect(common, cpu)
+    return common
+
+
 def overlap_s(intervals: Intervals, start: float, end: float) -> float:
     """Time of ``[start, end]`` covered by merged ``intervals``, s."""
     return sum(max(0.0, min(end, b) - max(start, a)) for a, b in intervals)
@@ -104,11 +121,7 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
     thread had the CPU for at least half of the step and ``"long step, off CPU"`` if not
     (it waited for a CPU or for the GIL); else ``"unexplained"``.
     """
-    per_cpu = [merge(w) for w in stalls_per_cpu]
-    union = merge(w for cpu in per_cpu for w in cpu)
-    common = per_cpu[0] if per_cpu else []
-    for cpu in per_cpu[1:]:
-        common = intersect(common, cpu)
+    common, union = all_stalled(stalls_per_cpu), any_stalled(stalls_per_cpu)
     out = []
     for m in misses:
         start, end = m.arrival_s, m.arrival_s + m.latency_s
@@ -139,16 +152,13 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
 
 def count_causes(attributed: list[dict]) -> dict[str, int]:
     """How many of :func:`attribute_misses`' misses have each cause."""
-    causes: dict[str, int] = {}
-    for m in attributed:
-        causes[m["cause"]] = causes.get(m["cause"], 0) + 1
-    return causes
+    return dict(Counter(m["cause"] for m in attributed))
 
 
 def stall_summary_of(stalls: dict, t0_s: float) -> dict:
     """What the JSON of a bench keeps of :meth:`StallProbes.stop`'s result; window starts
     are taken from ``t0_s`` (the flight's start, monotonic clock)."""
-    union = merge(w for cpu in stalls["windows"] for w in cpu)
+    union = any_stalled(stalls["windows"])
     return {
         "policy": stalls["policy"],
         "cpus": stalls["cpus"],
@@ -282,9 +292,7 @@ def baseline(duration_s: float, json_path: str | Path | None = None) -> dict:
         finally:
             stalls = probes.stop()
     per_cpu = [merge(w) for w in stalls["windows"]]
-    common = per_cpu[0]
-    for cpu in per_cpu[1:]:
-        common = intersect(common, cpu)
+    common = all_stalled(per_cpu)
     minutes = duration_s / 60.0
     result = {
         "date": dt.date.today().isoformat(),
