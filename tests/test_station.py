@@ -271,6 +271,25 @@ def test_mission_table_agrees_with_direct_evaluation():
         np.testing.assert_array_equal(a, b)
 
 
+def test_mission_table_chunks_are_bitwise_the_whole_table_and_stay_few():
+    from groundstation.station.mission import MissionTable
+
+    m = Mission(load_trajectory("circle_1m_0p4mps"), (0.1, -0.2, 0.05), 3.0, 2.0, 60.0)
+    whole = MissionTable(m, 0.01, chunk_rows=10**9)  # one chunk: the table built at once
+    n, dt = 20, 0.1
+    taus = [0.01 * k + dt * np.arange(n + 1) for k in range(0, 6000, 37)]
+    taus.append(0.01 * 12 + dt * np.arange(n + 1))  # back to the start: a dropped chunk
+    for chunk_rows in (1, 7, 512):
+        table = MissionTable(m, 0.01, chunk_rows=chunk_rows)
+        for tau in taus:
+            for a, b in zip(table.sample(tau), whole.sample(tau), strict=True):
+                assert a.tobytes() == b.tobytes()
+            # the rows asked for and at most one chunk either side
+            assert table.chunks_held <= 2 + -(-200 // chunk_rows) + 1
+    with pytest.raises(ValueError, match="chunk_rows"):
+        MissionTable(m, 0.01, chunk_rows=0)
+
+
 def test_a_hold_nobody_resumes_ends_in_a_landing():
     cfg = _short_config("l1_mpc")
     cfg = dataclasses.replace(cfg, watchdog=dataclasses.replace(cfg.watchdog, hold_timeout_s=1.0))

@@ -88,18 +88,54 @@ class MissionTable:
     multiples of the period those instants are grid points, so a lookup replaces evaluating
     the trajectory 21 times a step (a third of a millisecond). Off-grid or out-of-range
     instants are evaluated directly.
+
+    The table is built in chunks of ``chunk_rows`` rows when a step first needs them, and a
+    chunk more than one chunk behind or ahead of the rows asked for is dropped. Tabulating a
+    600 s mission at once took 14-20 ms in the step of the first pose, a deadline miss;
+    a chunk of 512 rows takes about 0.3 ms, and the station's ``prepare`` (after the
+    setpoint is sent) is where a new one is usually built. Memory stays a few chunks
+    whatever the mission's length. The rows are bit for bit those of tabulating the whole
+    mission at once: ``Mission.sample`` is elementwise and row ``k`` is always sampled at
+    ``step_s * k`` (a test checks).
     """
 
-    def __init__(self, mission: Mission, step_s: float, margin_s: float = 2.0) -> None:
+    def __init__(
+        self, mission: Mission, step_s: float, margin_s: float = 2.0, chunk_rows: int = 512
+    ) -> None:
+        if chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be at least 1, got {chunk_rows}")
         self.mission = mission
         self.step_s = step_s
-        n = int(np.ceil((mission.end_s + margin_s) / step_s)) + 1
-        self._p, self._v, self._a = mission.sample(step_s * np.arange(n))
+        self.chunk_rows = chunk_rows
+        self.n_rows = int(np.ceil((mission.end_s + margin_s) / step_s)) + 1
+        self._chunks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _chunk(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows = self._chunks.get(c)
+        if rows is None:
+            k0 = c * self.chunk_rows
+            k1 = min(k0 + self.chunk_rows, self.n_rows)
+            rows = self._chunks[c] = self.mission.sample(self.step_s * np.arange(k0, k1))
+        return rows
 
     def sample(self, tau_s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tau = np.atleast_1d(np.asarray(tau_s, dtype=float))
         idx = tau / self.step_s
         k = np.rint(idx).astype(int)
-        if np.all(np.abs(idx - k) < 1e-6) and k.min() >= 0 and k.max() < len(self._p):
-            return self._p[k], self._v[k], self._a[k]
-        return self.mission.sample(tau)
+        if not (np.all(np.abs(idx - k) < 1e-6) and k.min() >= 0 and k.max() < self.n_rows):
+            return self.mission.sample(tau)
+        c0, c1 = int(k.min()) // self.chunk_rows, int(k.max()) // self.chunk_rows
+        for c in [c for c in self._chunks if c < c0 - 1 or c > c1 + 1]:
+            del self._chunks[c]
+        parts = [self._chunk(c) for c in range(c0, c1 + 1)]
+        j = k - c0 * self.chunk_rows
+        if len(parts) == 1:
+            p, v, a = parts[0]
+        else:
+            p, v, a = (np.concatenate([part[i] for part in parts]) for i in range(3))
+        return p[j], v[j], a[j]
+
+    @property
+    def chunks_held(self) -> int:
+        """How many chunks are in memory now."""
+        return len(self._chunks)
