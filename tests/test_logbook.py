@@ -685,3 +685,28 @@ def test_run_ids_kinds_and_damaged_run_directories(tmp_path):
     assert len(corrupt_warnings(ws)) == 2
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         open_run(tmp_path / "nothing")
+
+
+_FIRST_POSE = """
+import sys
+from groundstation.logbook.run import RunLog
+from groundstation.station.recording import StationRecorder
+log = RunLog("test", root=sys.argv[1]).open()
+rec = StationRecorder(log)
+events = []
+sys.addaudithook(lambda name, args: events.append(name) if name in ("compile", "exec") else None)
+modules = set(sys.modules)
+log.write_pose(rec.pose_topic, 1, [0.1, 0.2, 0.3], [1.0, 0.0, 0.0, 0.0])
+log.close()
+print(len(events), sorted(set(sys.modules) - modules))
+"""
+
+
+def test_the_station_recorder_builds_the_pose_codec_before_the_loop(tmp_path):
+    """rosbags generates its CDR code on first use (70 ms): not in the loop's first step."""
+    out = subprocess.run(
+        [sys.executable, "-c", _FIRST_POSE, str(tmp_path)],
+        capture_output=True, text=True, check=True, timeout=120,
+    ).stdout  # fmt: skip
+    compiled, imported = out.split(maxsplit=1)
+    assert (compiled, imported.strip()) == ("0", "[]")

@@ -14,7 +14,14 @@ from functools import cache
 
 import numpy as np
 
-__all__ = ["POSE_TYPE", "PoseStamped", "decode_pose", "encode_pose", "pose_msgdef"]
+__all__ = [
+    "POSE_TYPE",
+    "PoseStamped",
+    "decode_pose",
+    "encode_pose",
+    "pose_msgdef",
+    "prepare_codec",
+]
 
 #: ROS 2 type name of the payload (as in ``firmware_sim.mocap.POSE_TYPE``).
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
@@ -92,6 +99,16 @@ def encode_pose(stamp_ns: int, p_m, q_wxyz, frame_id: str = "world") -> bytes:
         ),
     )
     return bytes(ts.serialize_cdr(msg, POSE_TYPE))
+
+
+def prepare_codec() -> None:
+    """Build the typestore and the CDR encoder and decoder now, not on first use.
+
+    rosbags generates them the first time a pose is encoded: 70 ms here, which a realtime
+    loop would otherwise spend in the step that logs its first pose.
+    """
+    decode_pose(encode_pose(0, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+    pose_msgdef()
 
 
 def decode_pose(payload: bytes) -> PoseStamped:

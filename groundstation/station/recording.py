@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.logbook.poses import prepare_codec
 from groundstation.station.config import StationConfig
 from groundstation.station.core import ImuSample, PoseSample, StationInputs, StepRecord
 
@@ -181,6 +182,7 @@ class StationRecorder:
         self.pose_topic = f"/mocap/{body}/pose"
         runlog.add_json_channel(INPUTS_TOPIC, INPUTS_SCHEMA)
         runlog.add_json_channel(STEP_TOPIC, STEP_SCHEMA)
+        prepare_codec()  # not in the loop's first logged step
 
     def on_packet(self, packet: bytes) -> None:
         self.log.write_mavlink(packet)
