@@ -61,6 +61,7 @@ from bench.stalls import (
     attribute_misses,
     count_causes,
     cpu_steal_s,
+    miss_of,
     stall_summary_of,
 )
 
@@ -212,9 +213,7 @@ def run(
         if timing.latency_s == timing.latency_s:  # not nan: a pose came this step
             latencies.append(timing.latency_s)
             if timing.latency_s > period_s:
-                misses.append(
-                    Miss(timing.arrival_s, timing.latency_s, timing.step_wall_s, timing.step_cpu_s)
-                )
+                misses.append(miss_of(timing, rec))
         if time.monotonic() >= next_sample_s:
             sample("start" if not memory else f"minute {len(memory)}")
             next_sample_s += 60.0

@@ -59,6 +59,15 @@ class Miss:
     """Wall time of the station's step (``StationCore.decide``) in it."""
     decide_cpu_s: float = float("nan")
     """CPU time of the loop's thread in that step."""
+    solve_s: float = float("nan")
+    """Wall time of the MPC solve in that step (its fallback ladder's clock); nan if none."""
+    solver_status: str = ""
+    fallback: str = ""
+    """The ladder's choice: ``none``, ``shifted`` or ``hover`` (empty: no MPC this step)."""
+    phase: str = ""
+    """The station's phase after the step."""
+    mission_t_s: float = float("nan")
+    """Mission time of the step, s."""
 
 
 Intervals = list[tuple[float, float]]
@@ -145,9 +154,30 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
                 "stall_all_ms": round(1e3 * stall_all, 2),
                 "stall_any_ms": round(1e3 * stall_any, 2),
                 "cause": cause,
+                "solve_ms": round(1e3 * m.solve_s, 2),
+                "solver_status": m.solver_status,
+                "fallback": m.fallback,
+                "phase": m.phase,
+                "mission_t_s": round(m.mission_t_s, 3),
             }
         )
     return out
+
+
+def miss_of(timing, record) -> Miss:
+    """The :class:`Miss` of one step from its ``StepTiming`` and ``StepRecord``."""
+    cmd = record.command
+    return Miss(
+        timing.arrival_s,
+        timing.latency_s,
+        timing.step_wall_s,
+        timing.step_cpu_s,
+        float("nan") if cmd is None else cmd.solve_time_s,
+        "" if cmd is None else cmd.solver_status,
+        "" if cmd is None else cmd.fallback,
+        record.phase,
+        record.mission_t_s,
+    )
 
 
 def count_causes(attributed: list[dict]) -> dict[str, int]:

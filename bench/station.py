@@ -30,11 +30,11 @@ from pathlib import Path
 import numpy as np
 
 from bench.stalls import (
-    Miss,
     StallProbes,
     attribute_misses,
     count_causes,
     cpu_steal_s,
+    miss_of,
     stall_summary_of,
 )
 
@@ -131,8 +131,8 @@ def run(
     step = np.array([t.step_wall_s for t in flight.timing]) * 1e3
     track = [r.command.solve_time_s for r in flight.records if r.command is not None]
     misses = [
-        Miss(t.arrival_s, t.latency_s, t.step_wall_s, t.step_cpu_s)
-        for t in flight.timing
+        miss_of(t, r)
+        for t, r in zip(flight.timing, flight.records, strict=True)
         if t.latency_s > cfg.period_s  # nan (no pose) is not a miss
     ]
     attributed = attribute_misses(misses, stalls["windows"] if stalls else [], cfg.period_s)
