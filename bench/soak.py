@@ -178,7 +178,11 @@ def run(
     probe = stalls = None
     proc = start_emulator(mport, zport, config=str(emu_cfg), log_path=tmp / "emulator.log")
     memory: list[dict] = []
-    latencies = array("d")
+    # Room for every latency, written now so that the bench's own store does not show as
+    # growth of the station's memory (it grew 188 KiB in 245 s as an appended array).
+    latencies = np.full(int(1.25 * (duration_s + 60.0) / cfg.period_s), np.nan)
+    overflow = array("d")
+    n_latencies = 0
     packets = 0
     poses_used = 0
     load_start = os.getloadavg()
@@ -205,13 +209,17 @@ def run(
         )
 
     def on_step(inp, rec, timing) -> None:
-        nonlocal poses_used, next_sample_s
+        nonlocal poses_used, next_sample_s, n_latencies
         recorder.on_step(inp, rec, timing)
         op.on_step(rec)
         if inp.pose is not None:
             poses_used += 1
         if timing.latency_s == timing.latency_s:  # not nan: a pose came this step
-            latencies.append(timing.latency_s)
+            if n_latencies < len(latencies):
+                latencies[n_latencies] = timing.latency_s
+            else:
+                overflow.append(timing.latency_s)
+            n_latencies += 1
             if timing.latency_s > period_s:
                 misses.append(miss_of(timing, rec))
         if time.monotonic() >= next_sample_s:
@@ -268,7 +276,7 @@ def run(
     read_s = time.monotonic() - t_read
     del run_back
 
-    lat_ms = np.frombuffer(latencies, dtype=float) * 1e3
+    lat_ms = np.concatenate([latencies[:n_latencies], np.frombuffer(overflow)]) * 1e3
     minutes = [m for m in memory if m["label"].startswith("minute")]
     growth = float("nan")
     if len(minutes) >= 2:  # after the first minute (imports, caches, first allocations)
