@@ -434,6 +434,78 @@ def test_sigkill_mid_run_keeps_everything_up_to_the_last_flush(tmp_path):
     )
 
 
+def _segmented_run(root: Path, n_flushes: int = 4, per_flush: int = 5) -> list[int]:
+    """A run whose MCAP goes on in a new file at every flush; returns the ``i`` written."""
+    written = []
+    with RunLog(
+        "test", root=root, run_id="seg", background_flush=False, mcap_segment_s=0.001
+    ) as log:
+        log.add_json_channel("/seq", {"type": "object"})
+        for _ in range(n_flushes):
+            for _k in range(per_flush):
+                i = len(written)
+                log.write_json("/seq", 10**9 + i, {"i": i})
+                log.write_pose("/mocap/cf1/pose", 10**9 + i, [0.01 * i, 0.0, 1.0], [1, 0, 0, 0])
+                written.append(i)
+            time.sleep(0.002)
+            log.flush()  # past segment_s: the next write goes to a new file
+        assert log.mcap_paths[-1].name == f"run.{n_flushes - 1:04d}.mcap"  # none left empty
+    return written
+
+
+def test_segmented_log_is_a_chain_of_finished_files_read_as_one(tmp_path):
+    from mcap.reader import make_reader
+
+    written = _segmented_run(tmp_path)
+    files = sorted(p.name for p in (tmp_path / "seg").glob("*.mcap"))
+    assert files == ["run.0001.mcap", "run.0002.mcap", "run.0003.mcap", "run.mcap"]
+    run = open_run(tmp_path / "seg")
+    assert run.problems == [] and run.manifest["counts"]["mcap_files"] == 4
+    seq = run["/seq"]
+    assert [r.data["i"] for r in seq] == written
+    assert [r.sequence for r in seq] == written  # sequence numbers run on across files
+    assert [r.data.p_m[0] for r in run["/mocap/cf1/pose"]] == [0.01 * i for i in written]
+    # Each file is a finished MCAP of its own: summary, both schemas, its share of messages.
+    for name in files[1:] + files[:1]:
+        with open(tmp_path / "seg" / name, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        n = summary.statistics.message_count
+        assert topics == {"/seq", "/mocap/cf1/pose"} and n == 10, (name, topics, n)
+
+
+def test_a_missing_or_damaged_segment_ends_the_records_there(tmp_path):
+    written = _segmented_run(tmp_path)
+    d = tmp_path / "seg"
+    (d / "run.0002.mcap").unlink()
+    with caught() as ws:
+        warnings.simplefilter("always")
+        run = open_run(d)
+    assert [r.data["i"] for r in run["/seq"]] == written[:10]
+    assert any("run.0002.mcap: missing" in p and "counts 4" in p for p in run.problems)
+    assert corrupt_warnings(ws) == run.problems
+    written = _segmented_run(tmp_path / "again")
+    d = tmp_path / "again" / "seg"
+    data = (d / "run.0001.mcap").read_bytes()
+    (d / "run.0001.mcap").write_bytes(data[: len(data) // 2])
+    with caught():
+        warnings.simplefilter("always")
+        run = open_run(d)
+    got = [r.data["i"] for r in run["/seq"]]
+    # run.mcap's five, then what of run.0001.mcap's survived; nothing after it
+    assert got == written[: len(got)] and 5 <= len(got) <= 10
+    assert any("later segment(s) were not read" in p for p in run.problems)
+
+
+def test_segment_length_must_be_positive(tmp_path):
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="segment_s"):
+            RunLog("test", root=tmp_path, mcap_segment_s=bad)
+        with pytest.raises(ValueError, match="segment_s"):
+            McapLogWriter(tmp_path / "x.mcap", segment_s=bad)
+    assert not any(tmp_path.iterdir())
+
+
 def test_background_flush_reaches_the_os_without_further_writes(tmp_path):
     with RunLog("test", root=tmp_path, run_id="idle", flush_interval_s=0.2) as log:
         log.add_json_channel("/a", {"type": "object"})

@@ -21,6 +21,16 @@ Writing mode, and why
     checksum at all. The data-section CRC (in ``DataEnd``) and the summary CRC (in the
     footer) are written at close, so in a finished file any flipped bit anywhere is noticed.
 
+Segments
+    The writer keeps one index entry per chunk in memory until close, for the summary: about
+    0.6 KiB a chunk, 4 MiB an hour at a 0.5 s flush. With ``segment_s``, the first write
+    after a flush that comes that long after the file was opened finishes the file and goes
+    to the next one (``run.mcap``, ``run.0001.mcap``, ``run.0002.mcap``, ...). Each is a
+    finished MCAP with its own summary and the schemas and channels declared again; the
+    per-channel sequence numbers run on. So the index held stays bounded, as with rosbag2's
+    split bags.
+    :func:`segment_paths` lists a log's files in order.
+
 Reading
     :func:`iter_mcap` / :func:`read_mcap` scan the data section record by record with bounds
     checks on every length, decompress each chunk with its declared size as a cap, verify its
@@ -61,6 +71,8 @@ __all__ = [
     "iter_mcap",
     "read_mcap",
     "recover_mcap",
+    "segment_path",
+    "segment_paths",
 ]
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -93,6 +105,7 @@ class McapLogWriter:
         chunk_size_bytes: int = 1 << 20,
         flush_interval_s: float | None = 0.5,
         fsync: bool = False,
+        segment_s: float | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(
@@ -100,29 +113,42 @@ class McapLogWriter:
             )
         if flush_interval_s is not None and not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0 or None, got {flush_interval_s!r}")
+        if segment_s is not None and not segment_s > 0:
+            raise ValueError(f"segment_s must be > 0 or None, got {segment_s!r}")
         self.path = Path(path)
         self.compression = compression
         self.chunk_size_bytes = chunk_size_bytes
         self.flush_interval_s = flush_interval_s
         """Flush on the first write this long after the last flush, s (None: on demand)."""
         self.fsync = fsync
+        self.segment_s = segment_s
+        """Go on in a new file at the first flush this long after opening one, s (None: never)."""
+        self.segments: list[Path] = []
+        """The files written so far, in order (the open one last)."""
         self.message_counts: dict[str, int] = {}
         """Messages written per topic."""
         self._fh: BinaryIO | None = None
         self._writer: Writer | None = None
-        self._channels: dict[str, tuple[int, str, Any]] = {}  # topic -> (id, kind, schema)
+        # topic -> (channel id, "json" or "pose", schema text, schema name)
+        self._channels: dict[str, tuple[int, str, Any, str]] = {}
         self._pose_schema_id: int | None = None
         self._last_flush_s = 0.0
+        self._segment_start_s = 0.0
+        self._segment_due = False
         self._dirty = False
 
     # -- lifecycle -------------------------------------------------------------------------
 
     def open(self) -> McapLogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("xb")  # never overwrite a log
+        self._open_file(self.path)
+        return self
+
+    def _open_file(self, path: Path) -> None:
+        fh = path.open("xb")  # never overwrite a log
         kind = _COMPRESSION[self.compression]
-        self._writer = Writer(
-            self._fh,
+        writer = Writer(
+            fh,
             chunk_size=self.chunk_size_bytes,
             compression=kind if kind is not None else CompressionType.NONE,
             enable_crcs=True,
@@ -131,10 +157,28 @@ class McapLogWriter:
         from groundstation.logbook.manifest import package_versions
 
         version = package_versions(("l1-knode-mpc",)).get("l1-knode-mpc", "unknown")
-        self._writer.start(profile="", library=f"{_LIBRARY} {version}")
-        self._fh.flush()  # the header reaches the file even if the run dies at once
-        self._last_flush_s = time.monotonic()
-        return self
+        writer.start(profile="", library=f"{_LIBRARY} {version}")
+        fh.flush()  # the header reaches the file even if the run dies at once
+        self._fh, self._writer = fh, writer
+        self.segments.append(path)
+        # A segment is a file of its own: declare every channel in it again.
+        channels, self._channels, self._pose_schema_id = self._channels, {}, None
+        for topic, (_, kind_, schema_text, name) in channels.items():
+            if kind_ == "json":
+                self._register_json(topic, schema_text, name)
+            else:
+                self._pose_channel(topic)
+        self._last_flush_s = self._segment_start_s = time.monotonic()
+        self._segment_due = False
+
+    def _finish_file(self) -> None:
+        self._writer.finish()
+        self._fh.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._writer = None
+        self._fh = None
 
     @property
     def is_open(self) -> bool:
@@ -144,13 +188,7 @@ class McapLogWriter:
         """Close the open chunk and write ``DataEnd``, the summary and the footer."""
         if self._writer is None:
             return
-        self._writer.finish()
-        self._fh.flush()
-        if self.fsync:
-            os.fsync(self._fh.fileno())
-        self._fh.close()
-        self._writer = None
-        self._fh = None
+        self._finish_file()
 
     def __enter__(self) -> McapLogWriter:
         return self.open()
@@ -167,7 +205,9 @@ class McapLogWriter:
             if self.fsync:
                 os.fsync(self._fh.fileno())
             self._dirty = False
-        self._last_flush_s = time.monotonic()
+        self._last_flush_s = now = time.monotonic()
+        if self.segment_s is not None and now - self._segment_start_s >= self.segment_s:
+            self._segment_due = True  # the next write goes to a new file (none if none comes)
 
     # -- channels --------------------------------------------------------------------------
 
@@ -183,7 +223,7 @@ class McapLogWriter:
         Declaring the same topic again with the same schema does nothing; with another
         schema it is a ``ValueError``.
         """
-        writer = self._require_open()
+        self._require_open()
         _check_topic(topic)
         if not isinstance(schema, Mapping) or schema.get("type") != "object":
             raise ValueError(
@@ -195,19 +235,24 @@ class McapLogWriter:
         except (TypeError, ValueError) as e:
             raise ValueError(f"topic {topic!r}: the schema is not plain JSON: {e}") from e
         if topic in self._channels:
-            _, kind, existing = self._channels[topic]
+            _, kind, existing, _ = self._channels[topic]
             if kind == "json" and existing == schema_text:
                 return
             raise ValueError(f"topic {topic!r} already has a channel with another schema")
-        name = str(schema.get("title") or topic.strip("/").replace("/", "."))
+        self._register_json(
+            topic, schema_text, str(schema.get("title") or topic.strip("/").replace("/", "."))
+        )
+        self.message_counts.setdefault(topic, 0)
+
+    def _register_json(self, topic: str, schema_text: str, name: str) -> None:
+        writer = self._require_open()
         schema_id = writer.register_schema(
             name=name, encoding="jsonschema", data=schema_text.encode()
         )
         channel_id = writer.register_channel(
             topic=topic, message_encoding="json", schema_id=schema_id, metadata=NONFINITE_METADATA
         )
-        self._channels[topic] = (channel_id, "json", schema_text)
-        self.message_counts.setdefault(topic, 0)
+        self._channels[topic] = (channel_id, "json", schema_text, name)
 
     def _pose_channel(self, topic: str) -> int:
         entry = self._channels.get(topic)
@@ -224,14 +269,19 @@ class McapLogWriter:
         channel_id = writer.register_channel(
             topic=topic, message_encoding="cdr", schema_id=self._pose_schema_id
         )
-        self._channels[topic] = (channel_id, "pose", None)
+        self._channels[topic] = (channel_id, "pose", None, POSE_TYPE)
         self.message_counts.setdefault(topic, 0)
         return channel_id
 
     # -- messages --------------------------------------------------------------------------
 
     def _add(self, topic: str, channel_id: int, t_ns: int, data: bytes) -> None:
-        writer = self._require_open()
+        self._require_open()
+        if self._segment_due:  # the last flush closed this file's last chunk
+            self._finish_file()
+            self._open_file(segment_path(self.path, len(self.segments)))
+            channel_id = self._channels[topic][0]
+        writer = self._writer
         seq = self.message_counts[topic]
         writer.add_message(
             channel_id=channel_id,
@@ -295,6 +345,21 @@ class McapLogWriter:
 def _check_topic(topic: object) -> None:
     if not isinstance(topic, str) or not topic:
         raise ValueError(f"a topic must be a non-empty str, got {topic!r}")
+
+
+def segment_path(first: str | Path, index: int) -> Path:
+    """File ``index`` of the log whose first file is ``first`` (0: ``first`` itself;
+    then ``run.0001.mcap``, ``run.0002.mcap``, ... for ``run.mcap``)."""
+    first = Path(first)
+    return first if index == 0 else first.with_name(f"{first.stem}.{index:04d}{first.suffix}")
+
+
+def segment_paths(first: str | Path) -> list[Path]:
+    """A log's files in order: ``first`` and each next segment, up to the first one missing."""
+    out: list[Path] = []
+    while (path := segment_path(first, len(out))).exists():
+        out.append(path)
+    return out
 
 
 # -- reading -------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ Layout of ``<root>/<run-id>/`` (run id ``YYYYmmdd-HHMMSS-<kind>-<6 hex>``, UTC):
     manifest.json   configs, model hashes, git commit, versions, times (see .manifest)
     run.tlog        every MAVLink packet sent and received (see .tlog)
     run.mcap        mocap poses (CDR PoseStamped) and JSON channels (see .mcaplog)
+    run.0001.mcap   ... its next segments, with ``mcap_segment_s`` (each a finished MCAP)
 
 Crash safety: both logs are flushed to the OS on the first write at least
 ``flush_interval_s`` (default 0.5 s) after the previous flush, by a background thread at
@@ -31,7 +32,13 @@ from typing import Any
 
 from groundstation.logbook.errors import warning_reporter
 from groundstation.logbook.manifest import base_manifest, read_manifest, time_entry, write_manifest
-from groundstation.logbook.mcaplog import McapLogWriter, Record, read_mcap
+from groundstation.logbook.mcaplog import (
+    McapLogWriter,
+    Record,
+    read_mcap,
+    segment_path,
+    segment_paths,
+)
 from groundstation.logbook.tlog import TlogWriter, read_tlog
 
 __all__ = ["KINDS", "RunLog", "RunReader", "make_run_id", "open_run"]
@@ -80,12 +87,15 @@ class RunLog:
         background_flush: bool = True,
         fsync: bool = False,
         compression: str = "zstd",
+        mcap_segment_s: float | None = None,
     ) -> None:
         _check_kind(kind)
         if run_id is not None and not _RUN_ID.match(run_id):
             raise ValueError(f"run_id {run_id!r} must be a plain name (letters, digits, ._-)")
         if not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        if mcap_segment_s is not None and not mcap_segment_s > 0:
+            raise ValueError(f"mcap_segment_s must be > 0 or None, got {mcap_segment_s!r}")
         self.kind = kind
         self.root = Path(root)
         self.run_id = run_id
@@ -97,6 +107,8 @@ class RunLog:
         self.background_flush = background_flush
         self.fsync = fsync
         self.compression = compression
+        self.mcap_segment_s = mcap_segment_s
+        """Start a new MCAP file this often, s (None: one file); see ``.mcaplog``."""
         self.manifest: dict[str, Any] | None = None
         self.dir: Path | None = None
         self._tlog: TlogWriter | None = None
@@ -134,6 +146,7 @@ class RunLog:
             compression=self.compression,
             flush_interval_s=None,
             fsync=self.fsync,
+            segment_s=self.mcap_segment_s,
         ).open()
         self._last_flush_s = time.monotonic()
         if self.background_flush:
@@ -162,6 +175,7 @@ class RunLog:
                     "tlog_packets": self._tlog.packets_written,
                     "tlog_signing_packets_refused": self._tlog.signing_packets_refused,
                     "mcap_messages": dict(self._mcap.message_counts),
+                    "mcap_files": len(self._mcap.segments),
                 },
                 extra=self.extra,
             )
@@ -180,7 +194,14 @@ class RunLog:
 
     @property
     def mcap_path(self) -> Path:
+        """The first MCAP file (the only one unless the log is segmented)."""
         return self._require_dir() / MCAP_NAME
+
+    @property
+    def mcap_paths(self) -> list[Path]:
+        """Every MCAP file written so far, in order."""
+        first = self.mcap_path
+        return list(self._mcap.segments) if self._mcap is not None else segment_paths(first)
 
     @property
     def manifest_path(self) -> Path:
@@ -321,7 +342,8 @@ def open_run(run_dir: str | Path) -> RunReader:
 
     Raises ``FileNotFoundError`` only if ``run_dir`` is not a directory. A missing or
     unreadable manifest or MCAP file is warned about and leaves ``manifest`` empty or no
-    records; the MCAP is read up to its last valid record. The tlog is read on demand
+    records; the MCAP (its segments in order) is read up to its last valid record, so the
+    records are a prefix of what was written. The tlog is read on demand
     (:meth:`RunReader.tlog`).
     """
     run_dir = Path(run_dir)
@@ -337,10 +359,23 @@ def open_run(run_dir: str | Path) -> RunReader:
     mcap_path = run_dir / _file_name(manifest, "mcap", MCAP_NAME)
     records: dict[str, list[Record]] = {}
     ordered: list[Record] = []
-    if mcap_path.exists():
-        ordered = read_mcap(mcap_path, problems=problems)
-        for record in ordered:
-            records.setdefault(record.topic, []).append(record)
-    else:
+    paths = segment_paths(mcap_path)
+    if not paths:
         report(f"{mcap_path}: missing; no records")
+    for i, path in enumerate(paths):
+        before = len(problems)
+        ordered.extend(read_mcap(path, problems=problems))
+        if len(problems) > before and i + 1 < len(paths):
+            # What is returned stays a prefix of what was written.
+            report(f"{path}: damaged, so its {len(paths) - i - 1} later segment(s) were not read")
+            break
+    counts = manifest.get("counts")
+    written = counts.get("mcap_files") if isinstance(counts, Mapping) else None
+    if isinstance(written, int) and written > len(paths):
+        report(
+            f"{segment_path(mcap_path, len(paths))}: missing; the manifest counts {written} "
+            f"MCAP files, {len(paths)} read"
+        )
+    for record in ordered:
+        records.setdefault(record.topic, []).append(record)
     return RunReader(run_dir, manifest, records, ordered, problems)

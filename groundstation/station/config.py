@@ -75,6 +75,10 @@ class StationConfig:
     """The vehicle's MAVLink endpoint (we send to it, and accept only its frames)."""
     system_id: Annotated[int, Field(ge=1, le=255)] = 255
     component_id: Annotated[int, Field(ge=0, le=255)] = 190
+    log_segment_s: NonNegFloat = 300.0
+    """The run's MCAP log goes on in a new file this often, s (0 = one file). The MCAP
+    writer holds an index entry per chunk until the file is finished (about 0.6 KiB a chunk,
+    two chunks a second), so segments keep a long flight's memory bounded."""
     signing_key_file: str = ""
     """MAVLink 2 signing key file ("" = unsigned): the same file as the emulator's
     ``[link] signing_key_file`` (64 hex characters or a passphrase, see

@@ -233,6 +233,7 @@ def open_station_log(
         # GIL while a pose waits; the loop writes every period, so the flushes it does
         # itself, after each setpoint, come on time.
         background_flush=lockstep,
+        mcap_segment_s=config.log_segment_s or None,
     ).open()
     if model.is_file():
         shutil.copyfile(model, runlog.dir / MODEL_FILE)
