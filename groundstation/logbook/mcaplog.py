@@ -122,7 +122,8 @@ class McapLogWriter:
         """Flush on the first write this long after the last flush, s (None: on demand)."""
         self.fsync = fsync
         self.segment_s = segment_s
-        """Go on in a new file at the first flush this long after opening one, s (None: never)."""
+        """Go on in a new file at the first write after a flush this long after opening one, s
+        (None: never)."""
         self.segments: list[Path] = []
         """The files written so far, in order (the open one last)."""
         self.message_counts: dict[str, int] = {}
@@ -135,6 +136,7 @@ class McapLogWriter:
         self._last_flush_s = 0.0
         self._segment_start_s = 0.0
         self._segment_due = False
+        self._library: str | None = None
         self._dirty = False
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -154,10 +156,12 @@ class McapLogWriter:
             enable_crcs=True,
             enable_data_crcs=True,
         )
-        from groundstation.logbook.manifest import package_versions
+        if self._library is None:  # looked up once: a new segment is opened in the loop
+            from groundstation.logbook.manifest import package_versions
 
-        version = package_versions(("l1-knode-mpc",)).get("l1-knode-mpc", "unknown")
-        writer.start(profile="", library=f"{_LIBRARY} {version}")
+            version = package_versions(("l1-knode-mpc",)).get("l1-knode-mpc", "unknown")
+            self._library = f"{_LIBRARY} {version}"
+        writer.start(profile="", library=self._library)
         fh.flush()  # the header reaches the file even if the run dies at once
         self._fh, self._writer = fh, writer
         self.segments.append(path)
