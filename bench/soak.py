@@ -183,6 +183,7 @@ def run(
     latencies = np.full(int(1.25 * (duration_s + 60.0) / cfg.period_s), np.nan)
     overflow = array("d")
     n_latencies = 0
+    last_qp_calls = 0
     packets = 0
     poses_used = 0
     load_start = os.getloadavg()
@@ -209,7 +210,8 @@ def run(
         )
 
     def on_step(inp, rec, timing) -> None:
-        nonlocal poses_used, next_sample_s, n_latencies
+        nonlocal poses_used, next_sample_s, n_latencies, last_qp_calls
+        qp_calls = station.controller.mpc.qp_solver_calls  # None: the back-end counts none
         recorder.on_step(inp, rec, timing)
         op.on_step(rec)
         if inp.pose is not None:
@@ -221,7 +223,9 @@ def run(
                 overflow.append(timing.latency_s)
             n_latencies += 1
             if timing.latency_s > period_s:
-                misses.append(miss_of(timing, rec))
+                calls = -1 if qp_calls is None else qp_calls - last_qp_calls
+                misses.append(miss_of(timing, rec, calls))
+        last_qp_calls = qp_calls or 0
         if time.monotonic() >= next_sample_s:
             sample("start" if not memory else f"minute {len(memory)}")
             next_sample_s += 60.0

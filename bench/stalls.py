@@ -64,6 +64,8 @@ class Miss:
     solver_status: str = ""
     fallback: str = ""
     """The ladder's choice: ``none``, ``shifted`` or ``hover`` (empty: no MPC this step)."""
+    qp_solver_calls: int = -1
+    """QP-solver calls in that step (0: the RTI's unconstrained shortcut; -1: not counted)."""
     phase: str = ""
     """The station's phase after the step."""
     mission_t_s: float = float("nan")
@@ -157,6 +159,7 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
                 "solve_ms": round(1e3 * m.solve_s, 2),
                 "solver_status": m.solver_status,
                 "fallback": m.fallback,
+                "qp_solver_calls": m.qp_solver_calls,
                 "phase": m.phase,
                 "mission_t_s": round(m.mission_t_s, 3),
             }
@@ -164,7 +167,7 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
     return out
 
 
-def miss_of(timing, record) -> Miss:
+def miss_of(timing, record, qp_solver_calls: int = -1) -> Miss:
     """The :class:`Miss` of one step from its ``StepTiming`` and ``StepRecord``."""
     cmd = record.command
     return Miss(
@@ -175,6 +178,7 @@ def miss_of(timing, record) -> Miss:
         float("nan") if cmd is None else cmd.solve_time_s,
         "" if cmd is None else cmd.solver_status,
         "" if cmd is None else cmd.fallback,
+        qp_solver_calls,
         record.phase,
         record.mission_t_s,
     )

@@ -222,3 +222,4 @@ def test_unconstrained_first_gives_the_qp_solvers_answer_and_uses_it_only_when_f
     assert plain.n_unconstrained == 0 and plain.n_qp == 80
     # Both paths were taken: the QP while saturated, the shortcut once settled.
     assert fast.n_qp >= 3 and fast.n_unconstrained >= 40, (fast.n_qp, fast.n_unconstrained)
+    assert (mpcs[True].qp_solver_calls, mpcs[False].qp_solver_calls) == (fast.n_qp, 80)

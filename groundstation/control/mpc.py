@@ -622,6 +622,13 @@ class _DiagnosticsMixin:
         return self._core.diagnostics.n_failures
 
     @property
+    def qp_solver_calls(self) -> int | None:
+        """QPs handed to the QP solver since construction; with the RTI's unconstrained
+        shortcut, the iterations whose bounds were active (None: no such counter)."""
+        qp = getattr(self._core.backend, "qp", None)
+        return getattr(qp, "n_qp", None)
+
+    @property
     def last_qp_iterations(self) -> int | None:
         """Iterations of the last solve (RTI: QPs; IPOPT: its iterations), None before any."""
         last = self._core.last_solution
