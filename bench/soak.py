@@ -20,7 +20,8 @@ an operator would; holds and resumes are counted. Reported (JSON, default
 * loop latency (pose arrival → setpoint sent) median, p99, max, and deadline misses
   (latency above one control period); MPC overruns (solve above ``budget_s``) and fallbacks;
 * resident memory (VmRSS) of the station and of the emulator at start, every minute, end,
-  and the station's growth rate after the first minute;
+  and the station's growth rate after the first minute and after the log's first segment
+  (``[station] log_segment_s`` plus a minute: the MCAP index grows until then);
 * log completeness: steps flown against steps and inputs in the MCAP read back with
   ``open_run`` (and its problems), poses logged, tlog packets handed over against read back;
 * mocap: samples lost on the way (the watchdog's sequence gaps), rejects, holds;
@@ -282,10 +283,11 @@ def run(
 
     lat_ms = np.concatenate([latencies[:n_latencies], np.frombuffer(overflow)]) * 1e3
     minutes = [m for m in memory if m["label"].startswith("minute")]
-    growth = float("nan")
-    if len(minutes) >= 2:  # after the first minute (imports, caches, first allocations)
-        t = np.array([m["t_s"] for m in minutes]) / 60.0
-        growth = float(np.polyfit(t, [m["station_rss_mb"] for m in minutes], 1)[0])
+    growth = growth_mb_per_min(minutes)  # after the first minute (imports, first allocations)
+    # The MCAP index grows until the first segment is finished; after that, the next
+    # segments' indexes reuse its memory.
+    segment_s = cfg.log_segment_s
+    growth_later = growth_mb_per_min([m for m in minutes if m["t_s"] >= segment_s + 60.0])
     outages = op.finish()
     if stalls is not None:  # the longest stall of any CPU in each episode's last 0.5 s
         union = any_stalled(stalls["windows"])
@@ -341,6 +343,8 @@ def run(
         "phase_entries": op.phases,
         "memory": memory,
         "station_rss_growth_mb_per_min": growth,
+        "log_segment_s": segment_s,
+        "station_rss_growth_after_first_segment_mb_per_min": growth_later if segment_s else None,
         "memory_growth_by_line": _growth_by_line(snapshots) if trace_memory else None,
         "log": {
             "steps_flown": flight.steps,
@@ -367,6 +371,14 @@ def run(
     out.write_text(json.dumps(result, indent=2) + "\n")
     result["json"] = str(out)
     return result
+
+
+def growth_mb_per_min(samples: list[dict]) -> float:
+    """Slope of the station's RSS over ``memory`` samples, MiB/min (nan if under two)."""
+    if len(samples) < 2:
+        return float("nan")
+    t_min = np.array([m["t_s"] for m in samples]) / 60.0
+    return float(np.polyfit(t_min, [m["station_rss_mb"] for m in samples], 1)[0])
 
 
 def _growth_by_line(snapshots: dict, top: int = 15) -> dict | None:
@@ -424,6 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         keep_log=args.keep_log,
     )
     mem = r["memory"]
+    later = r["station_rss_growth_after_first_segment_mb_per_min"]
     print(
         f"{r['steps']} steps in {r['wall_s']} s ({r['controller']}), final phase "
         f"{r['final_phase']}, landed {r['landed']}\n"
@@ -432,7 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         f"({100 * r['deadline_miss_fraction']:.3f} %; causes {r['deadline_miss_causes']}); "
         f"MPC overruns {r['mpc_overruns']}\n"
         f"station RSS {mem[0]['station_rss_mb']} -> {mem[-1]['station_rss_mb']} MiB "
-        f"(growth after minute 1: {r['station_rss_growth_mb_per_min']:.2f} MiB/min); "
+        f"(growth after minute 1: {r['station_rss_growth_mb_per_min']:.2f} MiB/min, after "
+        f"the first log segment: {later if later is None else round(later, 2)} MiB/min); "
         f"emulator {mem[0]['emulator_rss_mb']} -> {mem[-1]['emulator_rss_mb']} MiB\n"
         f"log complete: {r['log']['complete']} ({r['log']['steps_logged']}/"
         f"{r['log']['steps_flown']} steps, {r['log']['tlog_packets_read_back']}/"

@@ -64,6 +64,12 @@ class Miss:
     solver_status: str = ""
     fallback: str = ""
     """The ladder's choice: ``none``, ``shifted`` or ``hover`` (empty: no MPC this step)."""
+    wake_delay_s: float = float("nan")
+    """Arrival to the loop having the pose in hand (it wakes, or finds it when it comes back
+    from the step before)."""
+    busy_s: float = float("nan")
+    """Of the wake delay, the time the loop was still finishing the step before (logging,
+    collection) after the pose arrived."""
     qp_solver_calls: int = -1
     """QP-solver calls in that step (0: the RTI's unconstrained shortcut; -1: not counted)."""
     phase: str = ""
@@ -130,7 +136,10 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
     ``stall_any`` is (the loop may have been on the stalled CPU); else, when the station's
     own step took more than half of what is left, ``"long step, computing"`` if the loop's
     thread had the CPU for at least half of the step and ``"long step, off CPU"`` if not
-    (it waited for a CPU or for the GIL); else ``"unexplained"``.
+    (it waited for a CPU or for the GIL); else, when the loop took more than half of it to
+    have the pose in hand, ``"previous step's tail"`` if it was mostly still busy with the
+    step before and ``"late wake-up"`` if not (the thread waited for a CPU or the GIL);
+    else ``"unexplained"``.
     """
     common, union = all_stalled(stalls_per_cpu), any_stalled(stalls_per_cpu)
     out = []
@@ -145,6 +154,9 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
         elif m.decide_s > 0.5 * residual:
             computing = m.decide_cpu_s >= 0.5 * m.decide_s  # nan (not measured): off CPU
             cause = "long step, computing" if computing else "long step, off CPU"
+        elif m.wake_delay_s > 0.5 * residual:
+            busy = m.busy_s >= 0.5 * m.wake_delay_s  # nan (not measured): not busy
+            cause = "previous step's tail" if busy else "late wake-up"
         else:
             cause = "unexplained"
         out.append(
@@ -153,6 +165,8 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
                 "latency_ms": round(1e3 * m.latency_s, 2),
                 "decide_ms": round(1e3 * m.decide_s, 2),
                 "decide_cpu_ms": round(1e3 * m.decide_cpu_s, 2),
+                "wake_delay_ms": round(1e3 * m.wake_delay_s, 2),
+                "busy_ms": round(1e3 * m.busy_s, 2),
                 "stall_all_ms": round(1e3 * stall_all, 2),
                 "stall_any_ms": round(1e3 * stall_any, 2),
                 "cause": cause,
@@ -170,6 +184,7 @@ def attribute_misses(misses: list[Miss], stalls_per_cpu: list[list], period_s: f
 def miss_of(timing, record, qp_solver_calls: int = -1) -> Miss:
     """The :class:`Miss` of one step from its ``StepTiming`` and ``StepRecord``."""
     cmd = record.command
+    busy = max(timing.previous_end_s - timing.arrival_s, 0.0)  # nan (first step) stays nan
     return Miss(
         timing.arrival_s,
         timing.latency_s,
@@ -178,6 +193,8 @@ def miss_of(timing, record, qp_solver_calls: int = -1) -> Miss:
         float("nan") if cmd is None else cmd.solve_time_s,
         "" if cmd is None else cmd.solver_status,
         "" if cmd is None else cmd.fallback,
+        timing.woke_s - timing.arrival_s,
+        busy,
         qp_solver_calls,
         record.phase,
         record.mission_t_s,

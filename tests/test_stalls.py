@@ -31,6 +31,9 @@ def test_attribution_by_the_time_the_machine_stood_still():
         Miss(400.000, 0.012, 0.011, 0.0105),  # no stall; the step computed for 11 ms
         Miss(500.000, 0.012, 0.011, 0.001),  # no stall; an 11 ms step, 1 ms on the CPU
         Miss(300.005, 0.020, 0.0005),  # CPU 1 only, 15 ms of it: 5 ms left -> vCPU stall
+        # no stall, a short step; the loop had the pose 10 ms late, 8 ms of it still busy
+        Miss(600.000, 0.012, 0.001, 0.001, wake_delay_s=0.010, busy_s=0.008),
+        Miss(700.000, 0.012, 0.001, 0.001, wake_delay_s=0.010, busy_s=0.001),  # just late
     ]
     got = attribute_misses(misses, stalls, T)
     assert [g["cause"] for g in got] == [
@@ -40,6 +43,8 @@ def test_attribution_by_the_time_the_machine_stood_still():
         "long step, computing",
         "long step, off CPU",
         "vCPU stall",
+        "previous step's tail",
+        "late wake-up",
     ]
     assert got[0]["stall_all_ms"] == pytest.approx(6.0) and got[0]["stall_any_ms"] == 9.0
     assert got[2]["stall_all_ms"] == 0.0 and got[2]["stall_any_ms"] == pytest.approx(15.0)

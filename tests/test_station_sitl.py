@@ -83,6 +83,12 @@ def test_realtime_smoke_flight(ports, tmp_path):
     lat = flight.latencies_s()
     assert lat.size > 250  # ~100 Hz for 3.5 s
     assert np.all(lat > 0)
+    # The loop's timeline of a step with a pose: the step before ends, the pose arrives (or
+    # came already), the loop has it in hand, the setpoint leaves.
+    for t in flight.timing[1:]:
+        if t.latency_s == t.latency_s:
+            assert t.previous_end_s <= t.woke_s and t.arrival_s <= t.woke_s
+            assert t.woke_s - t.arrival_s + t.step_wall_s <= t.latency_s
     last = [r for r in flight.records if r.command is not None][-1]
     assert abs(last.p_m[2] - last.p_ref_m[2]) < 0.1  # it climbed to the circle's height
 

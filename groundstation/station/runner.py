@@ -76,6 +76,11 @@ class StepTiming:
     step_cpu_s: float = float("nan")
     """CPU time the loop's thread spent in :meth:`StationCore.decide`, s (far below
     ``step_wall_s``: the thread was off the CPU, waiting for it or for the GIL)."""
+    woke_s: float = float("nan")
+    """When the loop had this step's pose in hand, ``time.monotonic()``, s (realtime)."""
+    previous_end_s: float = float("nan")
+    """When the loop finished the step before, its logging and collection included,
+    ``time.monotonic()``, s (realtime; nan at the first step)."""
 
 
 @dataclass
@@ -156,6 +161,7 @@ def fly_over_wire(
         k = 0
         engaged = False
         prev_phase = None
+        previous_end_s = woke_s = float("nan")
         while True:
             if lockstep:
                 if k > 0:
@@ -238,6 +244,8 @@ def fly_over_wire(
                 sum(link.rejected.values()),
                 got.arrival_s if new else float("nan"),
                 step_cpu,
+                woke_s,
+                previous_end_s,
             )
             if new and latency > T:
                 flight.deadline_misses += 1
@@ -250,6 +258,7 @@ def fly_over_wire(
                 on_step(inp, rec, timing)
             if not lockstep:
                 idle_gc.step()
+                previous_end_s = time.monotonic()
             k += 1
             out_of_time = max_duration_s is not None and t_now >= max_duration_s
             if rec.action == "land" or station.phase == "done" or out_of_time:
