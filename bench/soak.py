@@ -277,6 +277,7 @@ def run(
     inputs_logged = len(run_back[INPUTS_TOPIC])
     poses_logged = len(run_back[f"/mocap/{cfg.mocap_body}/pose"])
     tlog_back = len(run_back.tlog())
+    mcap_files = run_back.manifest.get("counts", {}).get("mcap_files")
     problems = list(run_back.problems)
     read_s = time.monotonic() - t_read
     del run_back
@@ -360,6 +361,7 @@ def run(
             and tlog_back == packets
             and not problems,
             "read_back_s": round(read_s, 1),
+            "mcap_files": mcap_files,
             "bytes": sum(p.stat().st_size for p in runlog.dir.rglob("*") if p.is_file()),
         },
     }

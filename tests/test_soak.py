@@ -17,6 +17,7 @@ def test_short_soak_logs_every_step_and_attributes_every_miss(tmp_path):
     log = r["log"]
     assert log["complete"], log
     assert log["steps_logged"] == r["steps"] and log["tlog_packets_read_back"] > 0
+    assert log["mcap_files"] == 1 and r["log_segment_s"] == 300.0  # 4 s: one segment
     # Dropouts reach the station as sequence gaps (5 % of ~500 samples: 25 ± 15).
     assert 5 <= r["mocap_sequence_gaps"] <= 60
     assert r["mocap_latency_jitter_s"] == 0.004
