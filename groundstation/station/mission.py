@@ -92,7 +92,7 @@ class MissionTable:
     The table is built in chunks of ``chunk_rows`` rows when a step first needs them, and a
     chunk more than one chunk behind or ahead of the rows asked for is dropped. Tabulating a
     600 s mission at once took 14-20 ms in the step of the first pose, a deadline miss;
-    a chunk of 512 rows takes about 0.3 ms, and the station's ``prepare`` (after the
+    a chunk of 512 rows takes about 0.15 ms, and the station's ``prepare`` (after the
     setpoint is sent) is where a new one is usually built. Memory stays a few chunks
     whatever the mission's length. The rows are bit for bit those of tabulating the whole
     mission at once: ``Mission.sample`` is elementwise and row ``k`` is always sampled at
