@@ -186,18 +186,18 @@ def miss_of(timing, record, qp_solver_calls: int = -1) -> Miss:
     cmd = record.command
     busy = max(timing.previous_end_s - timing.arrival_s, 0.0)  # nan (first step) stays nan
     return Miss(
-        timing.arrival_s,
-        timing.latency_s,
-        timing.step_wall_s,
-        timing.step_cpu_s,
-        float("nan") if cmd is None else cmd.solve_time_s,
-        "" if cmd is None else cmd.solver_status,
-        "" if cmd is None else cmd.fallback,
-        timing.woke_s - timing.arrival_s,
-        busy,
-        qp_solver_calls,
-        record.phase,
-        record.mission_t_s,
+        arrival_s=timing.arrival_s,
+        latency_s=timing.latency_s,
+        decide_s=timing.step_wall_s,
+        decide_cpu_s=timing.step_cpu_s,
+        solve_s=float("nan") if cmd is None else cmd.solve_time_s,
+        solver_status="" if cmd is None else cmd.solver_status,
+        fallback="" if cmd is None else cmd.fallback,
+        wake_delay_s=timing.woke_s - timing.arrival_s,
+        busy_s=busy,
+        qp_solver_calls=qp_solver_calls,
+        phase=record.phase,
+        mission_t_s=record.mission_t_s,
     )
 
 
