@@ -7,7 +7,7 @@ held input.
 
 :func:`synthetic_flight` makes reproducible test data: the nominal equations with a heavier
 "true" mass under a simple geometric controller with input excitation, sampled at a fixed
-period (the lead wires the real data collection with the nominal MPC and the plant).
+period; :func:`synthetic_accel_flight` the same for the acceleration model.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ __all__ = [
     "WindowBatch",
     "make_windows",
     "split_train_holdout",
+    "synthetic_accel_flight",
     "synthetic_flight",
 ]
 
@@ -229,3 +230,41 @@ def synthetic_flight(
         for i in range(substeps):
             x = dopri5_step(f, t_s[k] + i * h, x, h)
     return FlightData(t_s, xs, us)
+
+
+def synthetic_accel_flight(
+    *,
+    duration_s: float = 12.0,
+    sample_period_s: float = 0.02,
+    speed_mps: float = 0.4,
+    radius_m: float = 1.0,
+    altitude_m: float = 1.0,
+    thrust_ratio: float = 0.032 / 0.034,
+    dither_mps2: float = 0.8,
+    seed: int = 0,
+) -> FlightData:
+    """The acceleration model's truth with a mass error, on a level circle: test data.
+
+    The vehicle obeys ``v̇ = k (a + g e_z) − g e_z`` with ``k = thrust_ratio`` (the mass
+    the firmware believes over the true mass), so the residual of the double integrator is
+    ``d_v = (k − 1)(a + g e_z)``. A PD tracker on the circle commands ``a`` (x = [p, v]),
+    plus a uniform dither of ±``dither_mps2`` per axis and sample so that ``∂d/∂a`` is
+    identifiable (without it ``a`` is a function of the state).
+    """
+    rng = np.random.default_rng(seed)
+    n = round(duration_s / sample_period_s) + 1
+    t = np.arange(n) * sample_period_s
+    g = np.array([0.0, 0.0, GRAVITY_MPS2])
+    state = np.array([radius_m, 0.0, altitude_m, 0.0, speed_mps, 0.0])
+    x, a = np.zeros((n, 6)), np.zeros((n, 3))
+    for k in range(n):
+        p_r, v_r, a_r = _circle(t[k], radius_m, speed_mps, altitude_m)
+        cmd = a_r + 4.0 * (p_r - state[:3]) + 3.0 * (v_r - state[3:])
+        cmd = cmd + rng.uniform(-dither_mps2, dither_mps2, 3)
+        x[k], a[k] = state, cmd
+
+        def f(_t, y, cmd=cmd):
+            return np.concatenate([y[3:], thrust_ratio * (cmd + g) - g])
+
+        state = dopri5_step(f, t[k], state, sample_period_s)
+    return FlightData(t, x, a)
