@@ -60,6 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     replay = sub.add_parser("replay", help="re-feed a recorded station run to the station core")
     replay.add_argument("log", help="a run directory under logs/")
     replay.add_argument("--check", action="store_true", help="setpoints must equal the log's")
+    replay.add_argument(
+        "--standard",
+        choices=("auto", "strict", "float32"),
+        default="auto",
+        help="what --check calls equal: strict (1e-9) where the log's compute fingerprint "
+        "matches this machine, else float32 (auto); or impose one",
+    )
     replay.add_argument("--dashboard", action="store_true", help="show the run in the dashboard")
     replay.add_argument("--host", default="127.0.0.1")
     replay.add_argument("--port", type=int, default=8080)

@@ -1,4 +1,6 @@
-"""Recorded-log replay: bit-exact setpoints, divergence reports, crash-safe logs, reruns."""
+"""Recorded-log replay: the standard by fingerprint (strict here, float32 on another machine),
+divergence reports at the right step, portability under other codegen flags and BLAS/torch
+kernel settings, crash-safe logs, reruns."""
 
 from __future__ import annotations
 
@@ -17,23 +19,132 @@ import pytest
 
 from firmware_sim.emulator import EmulatorConfig
 from groundstation.cli import main as gs_main
+from groundstation.control.fingerprint import compute_fingerprint, fingerprint_differences
 from groundstation.logbook.run import open_run
+from groundstation.models.knode import load_model, save_model
+from groundstation.models.knode_layout import pack_theta, unpack_theta
 from groundstation.station.config import dataclass_from_dict, station_config_from_dict
 from groundstation.station.core import build_station_core
 from groundstation.station.inproc import fly_in_process
 from groundstation.station.recording import STEP_TOPIC
-from groundstation.station.replay import replay_run
+from groundstation.station.replay import (
+    FLOAT32_FLOOR_MPS2,
+    replay_run,
+    setpoint_tolerance,
+)
 from groundstation.station.testlogs import VARIANTS
 
 DATA = Path(__file__).parent / "data" / "replay"
+NAMES = [v[0] for v in VARIANTS]
 
 
-@pytest.mark.parametrize("name", [v[0] for v in VARIANTS])
-def test_recorded_log_replays_bit_for_bit(name):
+@pytest.mark.parametrize("name", NAMES)
+def test_recorded_log_replays(name):
     result = replay_run(DATA / name, check=True)
     assert result.steps > 200
     assert result.divergences == [], result.first.text()
     assert result.problems == []
+    # On the machine that recorded the logs the whole flight is held to 1e-9; elsewhere the
+    # float32 standard covers at least the first second (the KNODE flights' horizons here:
+    # steps 95-102 of 302, docs/logs-and-replay.md).
+    assert result.compared >= 80
+    if not fingerprint_differences(open_run(DATA / name).manifest["extra"].get("fingerprint"),
+                                   compute_fingerprint()):  # fmt: skip
+        assert result.standard == "strict" and result.horizon is None
+
+
+def test_check_prints_the_standard_it_used(capsys):
+    assert gs_main(["replay", str(DATA / "mpc"), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "standard: strict" in out or "standard: float32" in out
+    assert gs_main(["replay", str(DATA / "mpc"), "--check", "--standard", "float32"]) == 0
+    out = capsys.readouterr().out
+    assert "standard: float32" in out and "requested" in out and "compared all 302" in out
+
+
+def test_a_log_without_fingerprint_is_foreign(tmp_path, capsys):
+    run = tmp_path / "old"
+    shutil.copytree(DATA / "knode_mpc", run)
+    manifest = json.loads((run / "manifest.json").read_text())
+    del manifest["extra"]["fingerprint"]
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    assert gs_main(["replay", str(run), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "standard: float32" in out and "records no compute fingerprint" in out
+    # The KNODE flight's controller amplifies rounding (a 1e-12 change of the inputs grows
+    # beyond float32 in about 100 steps), so only the steps before that are compared.
+    assert "compared steps 0-" in out
+
+
+def test_float32_tolerance_is_half_an_ulp_around_each_value_with_a_floor():
+    a = np.array([9.0, 1e-3, 0.0])
+    tol = setpoint_tolerance("float32", a, a)
+    assert tol[0] == pytest.approx(2 * 9.0 * 2**-24)
+    assert tol[1] == tol[2] == FLOAT32_FLOOR_MPS2 == pytest.approx(2**-24 * 9.80665)
+    # Each float32 value is known to ±half an ulp: at 9 m/s² values one ulp (9.5e-7) apart
+    # agree, two ulps apart do not.
+    ulp = float(np.spacing(np.float32(9.0)))
+    step = np.array([ulp, 0.0, 0.0])
+    one, two = a + step, a + 2 * step
+    assert np.all(np.abs(one - a) <= setpoint_tolerance("float32", a, one))
+    assert not np.all(np.abs(two - a) <= setpoint_tolerance("float32", a, two))
+
+
+def _first_beyond_float32(reference, perturbed) -> tuple[int, int]:
+    """(first step whose setpoints differ at all, first beyond the float32 standard)."""
+    any_k = f32_k = None
+    for k, (r, p) in enumerate(zip(reference.records, perturbed.records, strict=True)):
+        a, b = r.setpoint_mps2, p.setpoint_mps2
+        if a is None or b is None:
+            assert a is None and b is None, k
+            continue
+        if any_k is None and not np.array_equal(a, b):
+            any_k = k
+        if not np.all(np.abs(a - b) <= setpoint_tolerance("float32", a, b)):
+            f32_k = k
+            break
+    assert any_k is not None and f32_k is not None
+    return any_k, f32_k
+
+
+def _perturb_gain(run: Path) -> None:
+    manifest = json.loads((run / "manifest.json").read_text())
+    manifest["extra"]["station_config"]["estimator"]["tau_s"] *= 1 + 1e-4
+    (run / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _perturb_weight(run: Path) -> None:
+    """The largest output-layer weight W2 of the KNODE network, times 1 + 1e-4."""
+    model = load_model(run / "knode_model.json")
+    blocks = unpack_theta(model.layout, model.theta)
+    i = np.unravel_index(np.argmax(np.abs(blocks["W2"])), blocks["W2"].shape)
+    blocks["W2"][i] *= 1 + 1e-4
+    theta = pack_theta(model.layout, blocks)
+    save_model(dataclasses.replace(model, theta=theta), run / "knode_model.json")
+
+
+@pytest.mark.parametrize(
+    ("log", "perturb"),
+    [("l1_knode_mpc_int", _perturb_gain), ("knode_mpc", _perturb_weight)],
+    ids=["estimator_gain", "network_weight"],
+)
+def test_float32_check_catches_a_1e4_perturbation_at_its_step(tmp_path, log, perturb):
+    run = tmp_path / log
+    shutil.copytree(DATA / log, run)
+    perturb(run)
+    reference = replay_run(DATA / log)  # this machine's unperturbed replay
+    any_k, expected = _first_beyond_float32(reference, replay_run(run))
+    print(f"perturbation first shows at step {any_k}, beyond float32 at step {expected}")
+    result = replay_run(run, check=True, standard="float32")
+    assert result.standard == "float32"
+    assert result.horizon is None or expected < result.horizon, result.horizon_text()
+    first = result.first
+    assert first is not None, "a 1e-4 change of behaviour passed the float32 check"
+    assert first.step == expected
+    # Caught within 0.05 s of first touching a setpoint (measured: 1 -> 4 for the gain).
+    assert expected - any_k <= 5, (any_k, expected)
+    assert first.max_abs_diff > FLOAT32_FLOOR_MPS2
+    assert np.allclose(first.replayed, result.records[expected].setpoint_mps2, rtol=0, atol=0)
 
 
 def test_failsafe_and_payload_logs_show_what_they_are_named_for():
@@ -78,13 +189,16 @@ def test_the_manifest_is_enough_to_rerun_the_flight():
     flight = fly_in_process(station, emu)
     recorded = [r.data["setpoint_mps2"] for r in run[STEP_TOPIC]]
     assert len(recorded) == len(flight.records)
-    for k, (a, r) in enumerate(zip(recorded, flight.records, strict=True)):
+    # The replay check's standard: strict on the recording machine, else float32 up to the
+    # horizon its shadow replay finds.
+    check = replay_run(DATA / "payload_attach", check=True)
+    for k, (a, r) in enumerate(zip(recorded[: check.compared], flight.records, strict=False)):
         if a is None:
             assert r.setpoint_mps2 is None, k
         else:
-            np.testing.assert_allclose(
-                np.asarray(a), r.setpoint_mps2, rtol=0, atol=1e-9, err_msg=f"step {k}"
-            )
+            a = np.asarray(a)
+            tol = setpoint_tolerance(check.standard, a, r.setpoint_mps2)
+            assert np.all(np.abs(a - r.setpoint_mps2) <= tol), f"step {k}"
 
 
 _WRITER = textwrap.dedent(

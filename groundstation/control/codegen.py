@@ -8,10 +8,15 @@ generated code depends on:
 - the serialized CasADi functions (their expression graphs, with every constant baked in:
   nominal mass and inertia, dt, RK4 substeps, network *layout*; network weights and σ̂ are
   inputs, so online learning and L1 never recompile),
-- the CasADi version, the compiler command, its version string, the flags and the CPU model
-  (so a cache built with ``-march=native`` is never loaded on another processor).
+- the CasADi version, the compiler command, its version string, the flags and the CPU
+  (vendor, family, model, stepping and SIMD flags: a VM reports a bare "AMD EPYC" for several
+  generations, so the model name alone would let a ``-march=native`` library built for one
+  load on another).
 
 Cache directory: ``$L1KNODE_CACHE_DIR`` if set, else ``<repo>/.cache/codegen`` (git-ignored).
+Compiler flags: ``$L1KNODE_CODEGEN_FLAGS`` (split like a shell line, e.g. ``"-O1"``), if set
+and not empty, replaces the flags every config asks for; the replay tests use it to imitate
+another machine (docs/logs-and-replay.md).
 Writes are atomic (compile to a temporary name, then ``os.replace``), so two processes that
 compile the same key at once both end up loading a complete library.
 
@@ -24,6 +29,8 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import re
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -36,6 +43,7 @@ import casadi as ca
 
 __all__ = [
     "CACHE_ENV_VAR",
+    "FLAGS_ENV_VAR",
     "STATS",
     "CodegenError",
     "CodegenStats",
@@ -43,10 +51,15 @@ __all__ = [
     "cache_dir",
     "cache_key",
     "compile_functions",
+    "compiler_version",
+    "cpu_identity",
+    "effective_flags",
     "find_compiler",
+    "flags_override",
 ]
 
 CACHE_ENV_VAR = "L1KNODE_CACHE_DIR"
+FLAGS_ENV_VAR = "L1KNODE_CODEGEN_FLAGS"
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 _DEFAULT_FLAGS = ("-O1",)
 
@@ -93,7 +106,8 @@ def find_compiler() -> str | None:
     return None
 
 
-def _compiler_version(compiler: str) -> str:
+def compiler_version(compiler: str) -> str:
+    """First line of ``compiler --version`` (the command itself if that fails)."""
     try:
         out = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30)
         return out.stdout.splitlines()[0] if out.stdout else compiler
@@ -101,15 +115,46 @@ def _compiler_version(compiler: str) -> str:
         return compiler
 
 
-def _cpu_model() -> str:
+def flags_override() -> tuple[str, ...] | None:
+    """The flags ``$L1KNODE_CODEGEN_FLAGS`` imposes on every compile, or None if unset/empty."""
+    text = os.environ.get(FLAGS_ENV_VAR, "").strip()
+    return tuple(shlex.split(text)) if text else None
+
+
+def effective_flags(flags: Sequence[str]) -> tuple[str, ...]:
+    """The flags a compile asking for ``flags`` uses (the override wins)."""
+    override = flags_override()
+    return override if override is not None else tuple(flags)
+
+
+# The instruction-set extensions that change which code a compiler (-march=native) or a
+# kernel library (BLAS, PyTorch) picks; other /proc/cpuinfo flags (mitigations,
+# virtualisation) differ between hosts of one CPU without changing a result.
+_SIMD_FLAG = re.compile(r"^(sse|ssse|avx|fma|f16c|amx|bmi|adx|popcnt|lzcnt|abm|vaes|vpclmul|gfni)")
+_CPU_KEYS = {"vendor_id": "vendor", "cpu family": "family", "model": "model",
+             "model name": "model_name", "stepping": "stepping"}  # fmt: skip
+
+
+def cpu_identity() -> dict[str, str | list[str]]:
+    """The processor as far as it can change a float: vendor, family, model, model name,
+    stepping and SIMD flags (Linux ``/proc/cpuinfo``, first processor; elsewhere
+    :func:`platform.processor`)."""
+    out: dict[str, str | list[str]] = {}
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+                if not line.strip():
+                    break  # end of the first processor's block
+                key, _, value = (part.strip() for part in line.partition(":"))
+                if key in _CPU_KEYS:
+                    out[_CPU_KEYS[key]] = value
+                elif key in ("flags", "Features"):
+                    out["simd_flags"] = sorted(f for f in value.split() if _SIMD_FLAG.match(f))
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    if not out:
+        out = {"model_name": platform.processor() or platform.machine()}
+    return out
 
 
 def cache_key(
@@ -118,9 +163,9 @@ def cache_key(
     """Hash of what the generated library depends on (see the module docstring)."""
     h = hashlib.sha256()
     h.update(ca.__version__.encode())
-    h.update(_compiler_version(compiler).encode())
+    h.update(compiler_version(compiler).encode())
     h.update(" ".join(flags).encode())
-    h.update(_cpu_model().encode())
+    h.update(repr(sorted(cpu_identity().items())).encode())
     for fn in functions:
         h.update(fn.name().encode())
         h.update(fn.serialize().encode())
@@ -157,6 +202,7 @@ def compile_functions(
         STATS.uncompiled += 1
         return dict(zip(names, functions, strict=True))
 
+    flags = effective_flags(flags)
     key = cache_key(functions, compiler, flags)
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)

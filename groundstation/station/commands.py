@@ -279,7 +279,7 @@ def cmd_replay(args) -> int:
     from groundstation.station.replay import ReplayError, replay_run
 
     try:
-        result = replay_run(args.log, check=args.check)
+        result = replay_run(args.log, check=args.check, standard=args.standard)
     except ReplayError as exc:
         print(f"groundstation replay: {exc}", file=sys.stderr)
         return 2
@@ -290,13 +290,19 @@ def cmd_replay(args) -> int:
 
         replay_dashboard(args.log, result, host=args.host, port=args.port)
     if args.check:
+        print(result.standard_text())
+        if result.standard == "float32":
+            print(result.horizon_text())
         if result.divergences:
             print(
                 f"DIVERGED at {len(result.divergences)} of {result.steps} steps; first: "
                 f"{result.first.text()}"
             )
             return 1
-        print(f"OK: {result.steps} steps replayed, every setpoint equal to within 1e-9")
+        print(
+            f"OK: {result.steps} steps replayed, the {result.compared} compared within the "
+            f"{result.standard} standard (max |diff| {result.max_abs_diff_mps2:.3e} m/s²)"
+        )
     else:
         print(f"{result.steps} steps replayed")
     return 0

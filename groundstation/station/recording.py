@@ -14,8 +14,10 @@ Channels of ``run.mcap`` (JSON unless said otherwise; log time = station clock i
     The poses the station used, CDR ``geometry_msgs/msg/PoseStamped`` (Foxglove's 3D panel).
 
 ``run.tlog`` holds every MAVLink packet sent and received. The manifest's ``extra`` holds
-the station config (``station_config``), whether the loop was lockstep, and whether online
-learning was synchronous; the KNODE model file is copied into the run directory
+the station config (``station_config``), the compute fingerprint (``fingerprint``,
+:mod:`groundstation.control.fingerprint`: it decides how strictly ``replay --check``
+compares), whether the loop was lockstep, and whether online learning was synchronous; the
+KNODE model file is copied into the run directory
 (``knode_model.json``) and its sha256 recorded, so the run directory alone is enough to
 replay the flight.
 """
@@ -29,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.control.fingerprint import compute_fingerprint
 from groundstation.logbook.poses import prepare_codec
 from groundstation.station.config import StationConfig
 from groundstation.station.core import ImuSample, PoseSample, StationInputs, StepRecord
@@ -223,6 +226,7 @@ def open_station_log(
         models={"knode": model} if model.is_file() else None,
         extra={
             "station_config": dataclasses.asdict(config),
+            "fingerprint": compute_fingerprint(),
             "lockstep": lockstep,
             "online_synchronous": online_synchronous,
             **(extra or {}),
