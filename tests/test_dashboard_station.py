@@ -35,7 +35,7 @@ def test_every_step_with_a_pose_becomes_a_frame():
     k = 80
     np.testing.assert_array_equal(drawn[k].p_m, flight.records[k].p_m)
     np.testing.assert_array_equal(
-        drawn[k].sigma_hat["σ̂ (m/s², world)"], flight.records[k].command.sigma_hat_mps2
+        drawn[k].sigma_hat["σ̂ (m/s², world)"], flight.records[k].command.sigma_hat
     )
 
 

@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.emulator import load_emulator_config
+from groundstation.control.limits import limit_acceleration, tilt_rad
 from groundstation.metrics import recovery_time_s
 from groundstation.reference import load_trajectory
 from groundstation.station.config import load_station_config
 from groundstation.station.core import PoseSample, StationInputs, build_station_core
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
 from groundstation.station.inproc import fly_in_process
-from groundstation.station.limits import limit_acceleration, tilt_rad
 from groundstation.station.mission import Mission
 from groundstation.station.watchdog import MocapWatchdog
 

@@ -39,12 +39,13 @@ from pymavlink import mavutil
 from firmware_sim.mocap import PoseSample as MocapPose
 from firmware_sim.mocap import encode_pose_stamped
 from groundstation.control.l1 import load_l1_config
+from groundstation.control.levels import AccelReference
+from groundstation.control.limits import tilt_rad
 from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.link.mocap_subscriber import MocapSubscriber
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
 from groundstation.station.config import load_station_config
 from groundstation.station.core import ImuSample, PoseSample, StationInputs, build_station_core
-from groundstation.station.limits import tilt_rad
 from groundstation.station.runner import fly_over_wire
 
 ml = mavutil.mavlink
@@ -538,7 +539,7 @@ def test_sigma_hat_stays_in_its_bound_under_twice_the_design_disturbance():
             break
         a = rec.setpoint_mps2
         _assert_safe_setpoint(a, accel_max)
-        sigmas.append(rec.command.sigma_hat_mps2)
+        sigmas.append(rec.command.sigma_hat)
         acc = a + disturbance
         p, v = p + v * dt + 0.5 * acc * dt**2, v + acc * dt
     sigmas = np.array(sigmas)
@@ -577,17 +578,13 @@ def test_setpoint_respects_tilt_magnitude_and_sigma_bound_for_any_state(
 ):
     ctl = _controller(name)
     n, _ = ctl.horizon
-    cmd = ctl.update(
-        0.0,
-        np.array(p + v),
-        np.tile(p_ref, (n + 1, 1)),
-        np.tile(v_ref, (n + 1, 1)),
-        np.tile(a_ref, (n, 1)),
-        0.01,
+    reference = AccelReference(
+        np.tile(p_ref, (n + 1, 1)), np.tile(v_ref, (n + 1, 1)), np.tile(a_ref, (n, 1))
     )
-    _assert_safe_setpoint(cmd.accel_mps2, ctl.mpc.config.accel_max_mps2)
+    cmd = ctl.update(0.0, np.array(p + v), reference, 0.01)
+    _assert_safe_setpoint(cmd.u, ctl.mpc.config.accel_max_mps2)
     bound = np.array(ctl.l1.config.sigma_bound)
-    assert np.all(np.abs(cmd.sigma_hat_mps2) <= bound + 1e-12)
+    assert np.all(np.abs(cmd.sigma_hat) <= bound + 1e-12)
     assert np.all(np.isfinite(cmd.x_plan))
 
 
@@ -619,5 +616,5 @@ def test_core_never_sends_a_non_finite_setpoint_on_jumping_poses_and_wild_imu():
             sent += 1
             _assert_safe_setpoint(rec.setpoint_mps2, accel_max)
         if rec.command is not None:
-            assert np.all(np.abs(rec.command.sigma_hat_mps2) <= bound + 1e-12)
+            assert np.all(np.abs(rec.command.sigma_hat) <= bound + 1e-12)
     assert sent > 100

@@ -1,6 +1,6 @@
-"""The six controllers of the paper behind one interface, built from configs.
+"""The paper's six controllers as configs (``configs/controllers/*.toml``), built at a level.
 
-Every controller is the same loop with two switches, so the code reads like Algorithms 1–2:
+Every controller is the one loop of :mod:`groundstation.control.loop` with two switches:
 
 | name                    | model   | L1     | what it adds                                        |
 |-------------------------|---------|--------|-----------------------------------------------------|
@@ -11,38 +11,35 @@ Every controller is the same loop with two switches, so the code reads like Algo
 | ``l1_knode_mpc_direct`` | knode   | direct | Algorithm 1: ``ū = u*_0 + u_L1``                    |
 | ``l1_knode_mpc_int``    | knode   | int    | Algorithm 2: ``G σ̂`` inside the MPC model (eq. 12)  |
 
-At step ``k``: the L1 module propagates its predictor with the input applied over the last
-period and the new measurement, giving ``σ̂(k)`` and ``u_L1(k)``; the MPC is solved from
-``x(k)``; ``direct`` adds ``u_L1`` to ``u*_0``, ``int`` passes ``G σ̂`` to the MPC as a
-parameter. A seventh controller is a new ``configs/controllers/<name>.toml`` (and, if it needs
-a new kind of part, a new entry in :data:`MODEL_KINDS` or :data:`L1_MODES`).
+:func:`build_controller` turns a config into a :class:`~groundstation.control.loop.Controller`
+at either level (:data:`~groundstation.control.levels.LEVELS`: ``"full_state"`` for the
+simulation study, ``"acceleration"`` for the ground station): the model switch, the online
+learner's set-up and the residual the L1 predictor uses are made here once for both. A seventh
+controller is a new ``configs/controllers/<name>.toml`` (docs/controllers.md).
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal, Protocol
+from typing import Annotated, Literal
 
-import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
-from firmware_sim.state import INPUT_DIM, STATE_DIM
-from groundstation.control.l1 import Z_ROWS, L1Adaptive, L1State, load_l1_config
-from groundstation.control.mpc import FullStateMpc, MpcConfig, MpcSolution, load_mpc_config
-from groundstation.models.knode import KnodeModel, hover_thrust_N, residual_numpy
+from firmware_sim.config import CONFIG_DIR, STRICT, ConfigError, find_config, load_toml
+from groundstation.control.accel_mpc import AccelMpcConfig
+from groundstation.control.levels import LEVELS, LevelParts
+from groundstation.control.loop import Controller, ResidualWeights
+from groundstation.control.mpc import MpcConfig
+from groundstation.learning.online import OnlineLearner, load_online_config
+from groundstation.models.knode import KnodeModel, NumpyResidual
 from groundstation.models.nominal import NominalParams
-from groundstation.reference import Trajectory, reference_horizon
 
 __all__ = [
     "L1_MODES",
     "MODEL_KINDS",
-    "ControlDiagnostics",
-    "ControlOutput",
-    "Controller",
+    "PAPER_ORDER",
     "ControllerConfig",
     "NominalModelConfig",
     "build_controller",
@@ -53,6 +50,15 @@ __all__ = [
 
 MODEL_KINDS = ("nominal", "knode", "online")
 L1_MODES = ("none", "direct", "int")
+PAPER_ORDER = (
+    "mpc",
+    "knode_mpc",
+    "l1_mpc",
+    "knode_mpc_online",
+    "l1_knode_mpc_direct",
+    "l1_knode_mpc_int",
+)
+"""The six controllers of the paper, in its order."""
 
 
 @config_dataclass(config=STRICT)
@@ -99,235 +105,88 @@ def load_controller_config(name_or_path: str | Path) -> ControllerConfig:
 
 def controller_names() -> list[str]:
     """The controllers that have a config file, in the paper's order first."""
-    from firmware_sim.config import CONFIG_DIR
-
-    paper = [
-        "mpc",
-        "knode_mpc",
-        "l1_mpc",
-        "knode_mpc_online",
-        "l1_knode_mpc_direct",
-        "l1_knode_mpc_int",
-    ]
     found = sorted(p.stem for p in (CONFIG_DIR / "controllers").glob("*.toml"))
-    return [n for n in paper if n in found] + [n for n in found if n not in paper]
-
-
-@dataclass(frozen=True)
-class ControlDiagnostics:
-    """What a control step computed besides its command."""
-
-    sigma_hat: np.ndarray
-    """σ̂ = [σ_m (η N, τ N·m ×3), σ_um (body x, y force N)]; zeros without L1."""
-    z_hat: np.ndarray
-    """L1 predictor state ẑ = [v world m/s, ω body rad/s]; zeros without L1."""
-    u_l1: np.ndarray
-    """L1 control signal [N, N·m ×3] added to the MPC output (Direct); zeros otherwise."""
-    mpc_u0: np.ndarray
-    """The MPC's first input u*_0 [N, N·m ×3]."""
-    solve_time_s: float
-    solver_status: str
-    fallback: str
-    model_version: int = 0
-    """Version of the learned weights in use (online learning increments it)."""
-
-
-@dataclass(frozen=True)
-class ControlOutput:
-    u: np.ndarray
-    """Command [η N, τx, τy, τz N·m] to hold until the next control step."""
-    diagnostics: ControlDiagnostics
-
-
-class Controller(Protocol):
-    config: ControllerConfig
-
-    @property
-    def period_s(self) -> float: ...
-
-    def reset(self, t_s: float, x: np.ndarray) -> None: ...
-
-    def update(self, t_s: float, x: np.ndarray, trajectory: Trajectory) -> ControlOutput: ...
-
-
-_ZERO6 = np.zeros(6)
-_ZERO4 = np.zeros(4)
-
-
-@dataclass
-class KnodeL1MpcController:
-    """The one controller loop; the two switches (model, L1 mode) select the paper's six."""
-
-    config: ControllerConfig
-    nominal: NominalParams
-    mpc: FullStateMpc
-    l1: L1Adaptive | None
-    theta: np.ndarray | None
-    layout: object | None
-    learner: object | None = None
-    reference_mass_kg: float = 0.0
-    """Mass for the flatness feed-forward u_ref: the model's own hover mass, so the input cost
-    does not pull thrust away from what the model knows it needs (0 = the nominal mass)."""
-    _l1_state: L1State | None = None
-    _u_applied: np.ndarray = field(default_factory=lambda: np.zeros(INPUT_DIM))
-    _inertia: np.ndarray = field(init=False)
-    _u_min: np.ndarray = field(init=False)
-    _u_max: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        self._inertia = np.diag(self.nominal.inertia_diag_kgm2)
-        c = self.mpc.config
-        self._u_max = np.array([c.thrust_max_N, *c.moment_max_Nm])
-        self._u_min = np.array([c.thrust_min_N, *(-np.array(c.moment_max_Nm))])
-        if self.reference_mass_kg <= 0:
-            self.reference_mass_kg = self.nominal.mass_kg
-        if self.l1 is not None:
-            self._l1_state = L1State.uninitialized()
-
-    @property
-    def period_s(self) -> float:
-        return self.config.period_s
-
-    def reset(self, t_s: float, x: np.ndarray) -> None:
-        self.mpc.reset()
-        self._u_applied = np.array([self.nominal.mass_kg * self.nominal.gravity_mps2, 0, 0, 0])
-        # The first update initialises ẑ ← z from its own measurement (Algorithms 1-2, line 1).
-        self._l1_state = L1State.uninitialized() if self.l1 is not None else None
-
-    def _current_theta(self) -> tuple[np.ndarray | None, int]:
-        if self.learner is not None:
-            return self.learner.latest_theta(), self.learner.version
-        return self.theta, 0
-
-    def update(self, t_s: float, x: np.ndarray, trajectory: Trajectory) -> ControlOutput:
-        x = np.asarray(x, dtype=float)
-        if x.shape != (STATE_DIM,):
-            raise ValueError(f"state must have shape ({STATE_DIM},), got {x.shape}")
-        theta, version = self._current_theta()
-
-        sigma_hat, z_hat, u_l1, d_hat = _ZERO6, _ZERO6, _ZERO4, None
-        if self.l1 is not None:
-            self._l1_state = self.l1.step(self._l1_state, x, self._u_applied)
-            sigma_hat, z_hat = self._l1_state.sigma_hat, self._l1_state.z_hat
-            if self.config.l1 == "direct":
-                u_l1 = self._l1_state.u_l1
-            else:  # "int": G σ̂ enters the MPC model (eqs. 10-12)
-                d_hat = self.l1.d_hat(self._l1_state, x)
-
-        n, dt = self.mpc.config.horizon_steps, self.mpc.config.dt_s
-        x_ref, u_ref = reference_horizon(
-            trajectory, t_s, dt, n, self.reference_mass_kg, self._inertia
-        )
-        sol: MpcSolution = self.mpc.solve(
-            x, x_ref, u_ref, theta=theta, d_hat=d_hat, elapsed_s=self.period_s
-        )
-        # Direct adds u_L1 outside the MPC: keep the sum within what the rotors can deliver.
-        u = np.clip(sol.u0 + u_l1, self._u_min, self._u_max)
-        self._u_applied = u
-        if self.learner is not None:
-            # Deployment data: the state measured now and the input applied from now on.
-            self.learner.add_sample(t_s, x, u)
-        diag = ControlDiagnostics(
-            sigma_hat=np.array(sigma_hat),
-            z_hat=np.array(z_hat),
-            u_l1=np.array(u_l1),
-            mpc_u0=np.array(sol.u0),
-            solve_time_s=sol.solve_time_s,
-            solver_status=sol.status,
-            fallback=sol.fallback,
-            model_version=version,
-        )
-        return ControlOutput(u=u, diagnostics=diag)
-
-    def close(self) -> None:
-        if self.learner is not None:
-            self.learner.stop()
+    return [n for n in PAPER_ORDER if n in found] + [n for n in found if n not in PAPER_ORDER]
 
 
 def build_controller(
     config: ControllerConfig | str | Path,
     knode: KnodeModel | None = None,
     *,
+    level: str = "full_state",
     seed: int = 0,
-    mpc: str | Path | MpcConfig | None = None,
+    mpc: str | Path | MpcConfig | AccelMpcConfig | None = None,
+    l1_config: str | Path | None = None,
+    online: str | Path | None = None,
+    period_s: float | None = None,
     online_synchronous: bool = True,
     mpc_budget_s: float | None = None,
-) -> KnodeL1MpcController:
-    """Build a controller from its config; ``knode`` is needed for the learned models.
+    mpc_clock: Callable[[], float] | None = None,
+) -> Controller:
+    """The controller ``config`` names, at ``level`` (``"full_state"`` or ``"acceleration"``).
 
-    ``mpc`` overrides the controller's MPC config (a name such as ``"full_ipopt"`` for the
-    reference back-end, a path, or an :class:`MpcConfig`); ``seed`` seeds what is random in
-    the controller (online learning).
-    ``online_synchronous``: the online learner trains inside the step when a window completes
-    (in-process simulation, as the authors' simulator paused for each model); pass False for a
-    realtime loop, where it trains in a background thread.
-    ``mpc_budget_s`` overrides the MPC config's wall-clock budget per step (a lockstep study
-    passes a large one, so that its results do not depend on the machine's load).
+    ``knode``: the offline KNODE model of the level's kind (needed for model "knode"; model
+    "online" starts from it, or from the nominal model alone without it). The controller
+    config names its parts; ``mpc`` (a name, a path or a config object), ``l1_config``,
+    ``online`` and ``period_s`` override them (the ground station passes its own, and an
+    acceleration-level MPC config is always needed there). ``seed`` seeds what is random in
+    the controller (online learning). ``online_synchronous``: the online learner trains inside
+    the step when a window completes (in-process simulation, lockstep, replay); False: in a
+    background thread (realtime). ``mpc_budget_s`` overrides the MPC's wall-clock budget per
+    step (a lockstep study passes a large one, so that its results do not depend on the
+    machine's load); ``mpc_clock`` is the MPC's wall clock (replay passes a frozen one).
     """
-    if not isinstance(config, ControllerConfig):
-        config = load_controller_config(config)
-    nominal = load_nominal(config.nominal)
-    if isinstance(mpc, MpcConfig):
-        mpc_config = mpc
-    else:
-        mpc_config = load_mpc_config(mpc if mpc is not None else config.mpc)
-    if mpc_budget_s is not None:
-        mpc_config = dataclasses.replace(mpc_config, budget_s=mpc_budget_s)
+    cfg = config if isinstance(config, ControllerConfig) else load_controller_config(config)
+    if level not in LEVELS:
+        raise ConfigError(f"unknown controller level {level!r}; known: {sorted(LEVELS)}")
+    kind = LEVELS[level]
+    period = cfg.period_s if period_s is None else float(period_s)
+    if cfg.model == "knode" and knode is None:
+        raise ConfigError(f"controller '{cfg.name}': model 'knode' needs a trained KNODE model")
+    learned = knode if cfg.model != "nominal" else None
+    if learned is not None and learned.model_kind != kind.knode_kind:
+        raise ConfigError(
+            f"controller '{cfg.name}': the {kind.name} level needs a '{kind.knode_kind}' KNODE "
+            f"model, got a '{learned.model_kind}' one"
+        )
+    nominal = load_nominal(cfg.nominal)
 
-    if config.model == "knode" and knode is None:
-        raise ConfigError(f"controller '{config.name}': model 'knode' needs a trained KNODE model")
+    weights, layout, residual_z, learner = ResidualWeights(), None, None, None
+    if cfg.model == "knode":
+        layout = knode.layout
+        weights = ResidualWeights(theta=knode.theta)
+        if cfg.l1 != "none":
+            residual, rows = NumpyResidual(layout, knode.theta), kind.z_rows
 
-    learner = None
-    layout = knode.layout if knode is not None else None
-    theta = knode.theta if knode is not None else None
-    if config.model == "nominal":
-        layout, theta = None, None
-    elif config.model == "online":
-        from groundstation.learning.online import OnlineLearner, load_online_config
-        from groundstation.models.nominal import CASADI, quadrotor_xdot, torch_ops
+            def residual_z(x, u):  # d_θ,z: the z rows of the learned residual (eq. 6)
+                return residual(x, u)[..., rows]
 
-        ops = torch_ops()
+    elif cfg.model == "online":
+        f_torch, f_casadi = kind.online_nominal(nominal)
         learner = OnlineLearner(
             knode,
-            lambda x, u: quadrotor_xdot(x, u, nominal, ops),
-            load_online_config(config.online),
+            f_torch,
+            load_online_config(cfg.online if online is None else online),
             seed=seed,
             synchronous=online_synchronous,
-            nominal_casadi=lambda x, u: quadrotor_xdot(x, u, nominal, CASADI),
+            nominal_casadi=f_casadi,
         )
-        if not online_synchronous:
-            learner.start()
         layout = learner.combined_layout
-        theta = None
+        weights = ResidualWeights(learner=learner)
 
-    l1 = None
-    if config.l1 != "none":
-        residual_z = None
-        if config.model == "knode":
-            # d_θ,z: the rows of the learned residual for z = [v, ω] (eq. 6).
-            def residual_z(x, u, _lay=layout, _th=theta):
-                return residual_numpy(_lay, _th, x, u)[..., Z_ROWS]
-
-        l1 = L1Adaptive(
-            load_l1_config(config.l1_config),
-            nominal,
-            config.period_s,
-            residual_z,
-            residual_batched=True,
-        )
-
-    reference_mass = nominal.mass_kg
-    if config.model != "nominal" and knode is not None:
-        reference_mass = hover_thrust_N(knode, (0.0, 0.0, 1.0)) / nominal.gravity_mps2
-
-    mpc = FullStateMpc(mpc_config, nominal, layout=layout, with_l1=(config.l1 == "int"))
-    return KnodeL1MpcController(
-        config=config,
-        nominal=nominal,
-        mpc=mpc,
-        l1=l1,
-        theta=theta,
+    parts = LevelParts(
+        mpc=cfg.mpc if mpc is None else mpc,
+        l1_config=None if cfg.l1 == "none" else (cfg.l1_config if l1_config is None else l1_config),
+        period_s=period,
         layout=layout,
-        learner=learner,
-        reference_mass_kg=reference_mass,
+        residual_z=residual_z,
+        with_l1=cfg.l1 == "int",
+        nominal=nominal,
+        knode=learned,
+        mpc_budget_s=mpc_budget_s,
+        clock=mpc_clock,
     )
+    built = kind.build(parts)
+    if learner is not None and not online_synchronous:
+        learner.start()
+    return Controller(cfg.name, period, built, weights, cfg.l1)

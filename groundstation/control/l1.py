@@ -1,6 +1,7 @@
 """L1 adaptive module of the paper (eqs. 6–9, 13): state predictor, adaptation law, filter.
 
-Two forms share the same verbs (``initial_state``, ``step``, ``d_hat``):
+Two forms share the same verbs (``uninitialized_state``, ``initial_state``, ``step``,
+``d_hat``, ``d_hat_filtered``, ``mpc_d_hat``):
 
 * :class:`L1Adaptive`, the full-state form of the simulation study. Partial state
   ``z = [v (world ENU, m/s), ω (body FLU, rad/s)]``, input ``ū = [η N, τ N·m]``, uncertainty
@@ -135,6 +136,12 @@ class L1Config:
     "interpolate" follows the straight line from ``x_{k−1}`` to ``x_k`` (both are known at
     step k); "hold" keeps those of ``x_{k−1}`` (L1Quad), which biases σ̂ by about
     ``(|a| T / 2) ż`` in accelerated flight. See the module docstring."""
+    int_estimate: Literal["raw", "filtered"] = "raw"
+    """Which estimate the Int variant puts into the MPC's model (eqs. 10-11): "raw" is
+    ``d̂ = G σ̂`` (:meth:`L1Adaptive.d_hat`), as in the paper's simulation study; "filtered"
+    passes the matched channels through the low-pass filter first, ``G [F σ̂_m; σ̂_um]``
+    (:meth:`L1Adaptive.d_hat_filtered`; in the translational form ``F σ̂ = −u_L1``), as the
+    paper's physical experiments filter σ̂ "for both proposed schemes" (Sec. IV-B)."""
 
     @model_validator(mode="after")
     def _sizes(self) -> L1Config:
@@ -436,6 +443,25 @@ class L1Adaptive:
         """
         return self._G(self._measurement(x)) @ state.sigma_hat
 
+    def d_hat_filtered(self, state: L1State, x: ArrayLike) -> Array:
+        """``G(x) [F σ̂_m; σ̂_um] = G(x) [−u_L1; σ̂_um]``: eq. (10) with the matched channels
+        through the low-pass filter of eq. (13) (the unmatched ones have no filter). With the
+        identity filter it equals :meth:`d_hat`."""
+        sigma = np.concatenate([-np.asarray(state.u_l1), state.sigma_hat[MATCHED_DIM:]])
+        return self._G(self._measurement(x)) @ sigma
+
+    def mpc_d_hat(self, state: L1State, x: ArrayLike) -> Array:
+        """The estimate the Int variant holds in the MPC's model: :meth:`d_hat` or
+        :meth:`d_hat_filtered`, as ``config.int_estimate`` says."""
+        if self.config.int_estimate == "filtered":
+            return self.d_hat_filtered(state, x)
+        return self.d_hat(state, x)
+
+    @staticmethod
+    def uninitialized_state() -> L1State:
+        """The state before the first measurement (Algorithms 1-2, line 1)."""
+        return L1State.uninitialized()
+
     def _rhs_hold(self, state: L1State, x: Array, u: Array) -> Derivative:
         """Eq. (6) with R, ω, z and the residual of ``x_{k−1}`` held over the step."""
         z_prev = state.x_prev[Z_ROWS]
@@ -648,3 +674,20 @@ class L1Translational:
     def d_hat(self, state: L1TranslationalState, x: ArrayLike | None = None) -> Array:
         """Eq. (10) with G = I: the estimated world acceleration σ̂, m/s² (``x`` is unused)."""
         return np.array(state.sigma_hat)
+
+    def d_hat_filtered(self, state: L1TranslationalState, x: ArrayLike | None = None) -> Array:
+        """The filtered estimate ``F σ̂ = −u_L1`` (eq. 13), world m/s² (``x`` is unused): every
+        axis is matched, so the filter acts on all three."""
+        return -np.asarray(state.u_l1)
+
+    def mpc_d_hat(self, state: L1TranslationalState, x: ArrayLike | None = None) -> Array:
+        """The estimate the Int variant holds in the MPC's model: :meth:`d_hat` or
+        :meth:`d_hat_filtered`, as ``config.int_estimate`` says."""
+        if self.config.int_estimate == "filtered":
+            return self.d_hat_filtered(state, x)
+        return self.d_hat(state, x)
+
+    @staticmethod
+    def uninitialized_state() -> L1TranslationalState:
+        """The state before the first measurement (Algorithms 1-2, line 1)."""
+        return L1TranslationalState.uninitialized()

@@ -53,7 +53,7 @@ def frame_from_step(
         p_ref, v_ref = p, np.zeros(3)
     cmd = rec.command
     setpoint = rec.setpoint_mps2 if rec.setpoint_mps2 is not None else np.zeros(3)
-    sigma = {} if cmd is None else {"σ̂ (m/s², world)": cmd.sigma_hat_mps2}
+    sigma = {} if cmd is None else {"σ̂ (m/s², world)": cmd.sigma_hat}
     latency = math.nan if timing is None else timing.latency_s
     return DashboardFrame(
         t_s=rec.t_s,
@@ -63,7 +63,7 @@ def frame_from_step(
         p_ref_m=p_ref,
         v_ref_mps=v_ref,
         sigma_hat=sigma,
-        u_l1_mps2=np.zeros(3) if cmd is None else cmd.u_l1_mps2,
+        u_l1_mps2=np.zeros(3) if cmd is None else cmd.u_l1,
         accel_cmd_mps2=setpoint,
         solve_time_s=math.nan if cmd is None else cmd.solve_time_s,
         loop_latency_s=latency if latency == latency and latency >= 0 else math.nan,

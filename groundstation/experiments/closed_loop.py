@@ -14,7 +14,7 @@ from firmware_sim.params import VehicleParams
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario
 from firmware_sim.state import POS
-from groundstation.control.controllers import Controller
+from groundstation.control.loop import Controller
 from groundstation.metrics import TrackingMetrics, tracking_metrics
 from groundstation.reference import Trajectory, flat_to_state
 
@@ -88,7 +88,7 @@ def run_flight(
     if x0 is None:
         x0, _ = flat_to_state(trajectory.flat(0.0), vehicle.mass_kg, vehicle.inertia)
     plant.reset(np.asarray(x0, dtype=float), 0.0)
-    controller.reset(0.0, plant.x)
+    controller.reset()
 
     n_steps = round(duration_s / controller.period_s)
     rows: dict[str, list] = {k: [] for k in ("t", "x", "pr", "u", "s", "ul1", "f", "m", "st")}
@@ -103,17 +103,16 @@ def run_flight(
             break
         out = controller.update(t, x, trajectory)
         wrench = plant.disturbance_wrench()
-        d = out.diagnostics
         rows["t"].append(t)
         rows["x"].append(x)
         rows["pr"].append(p_ref)
         rows["u"].append(out.u)
-        rows["s"].append(d.sigma_hat)
-        rows["ul1"].append(d.u_l1)
+        rows["s"].append(out.sigma_hat)
+        rows["ul1"].append(out.u_l1)
         rows["f"].append(wrench.force_world_N)
         rows["m"].append(wrench.moment_body_Nm)
-        rows["st"].append(d.solve_time_s)
-        fallbacks += d.fallback != "none"
+        rows["st"].append(out.solve_time_s)
+        fallbacks += out.fallback != "none"
         for _ in range(substeps):
             plant.step(out.u)
 

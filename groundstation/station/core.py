@@ -36,8 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from groundstation.control.levels import AccelReference
+from groundstation.control.loop import Controller, ControlStep
 from groundstation.station.config import StationConfig
-from groundstation.station.controllers import AccelCommand, AccelController
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
 from groundstation.station.mission import Mission, MissionTable
 from groundstation.station.watchdog import MocapWatchdog
@@ -111,14 +112,14 @@ class StepRecord:
     a_ref_mps2: np.ndarray
     mocap_age_s: float
     mocap_gaps: int
-    command: AccelCommand | None
+    command: ControlStep | None
     """The controller's output and internals (None when the controller did not run)."""
 
 
 @dataclass
 class StationCore:
     config: StationConfig
-    controller: AccelController
+    controller: Controller
     mission_template: Mission
     """Trajectory and timing; its start is replaced by the first pose."""
     mission: Mission | None = None
@@ -234,8 +235,9 @@ class StationCore:
                 self.phase = "done"
             else:
                 pr, vr, ar = self._reference(self.mission_t_s)
-                cmd = self.controller.update(t, np.concatenate([p, self._v]), pr, vr, ar, elapsed)
-                setpoint = cmd.accel_mps2
+                x6 = np.concatenate([p, self._v])
+                cmd = self.controller.update(t, x6, AccelReference(pr, vr, ar), elapsed)
+                setpoint = cmd.u
                 p_ref, v_ref, a_ref = pr[0], vr[0], ar[0]
         if self.phase == "hold" and stale:
             setpoint = np.zeros(3)  # level at hover thrust: the firmware's own hover
@@ -313,14 +315,13 @@ def build_station_controller(
     online_synchronous: bool = True,
     mpc_clock=None,
     deadline: bool = True,
-) -> AccelController:
-    """The controller ``config`` names, built from the station's parts (see
+) -> Controller:
+    """The controller ``config`` names at the acceleration level, with the station's parts (see
     :func:`build_station_core` for the options)."""
     from groundstation.control.accel_mpc import load_accel_mpc_config
-    from groundstation.control.controllers import load_controller_config
+    from groundstation.control.controllers import build_controller, load_controller_config
     from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S
     from groundstation.models.knode import load_model
-    from groundstation.station.controllers import build_accel_controller
 
     mpc_config = load_accel_mpc_config(config.mpc)
     mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
@@ -328,16 +329,17 @@ def build_station_controller(
         mpc_config = dataclasses.replace(mpc_config, budget_s=LOCKSTEP_BUDGET_S)
     needs_model = load_controller_config(config.controller).model != "nominal"
     knode = load_model(config.model_path()) if needs_model else None
-    return build_accel_controller(
+    return build_controller(
         config.controller,
-        mpc_config,
-        config.l1,
         knode,
-        config.online,
-        config.period_s,
+        level="acceleration",
+        mpc=mpc_config,
+        l1_config=config.l1,
+        online=config.online,
+        period_s=config.period_s,
         seed=config.seed,
         online_synchronous=online_synchronous,
-        clock=mpc_clock,
+        mpc_clock=mpc_clock,
     )
 
 

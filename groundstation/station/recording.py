@@ -121,12 +121,13 @@ def step_to_json(rec: StepRecord, timing=None) -> dict[str, Any]:
         "step_wall_s": None if timing is None else timing.step_wall_s,
     }
     if cmd is not None:
+        # The acceleration level's ControlStep, with the log's names (units in the names).
         out["controller"] = {
-            "accel_mps2": cmd.accel_mps2,
-            "mpc_u0_mps2": cmd.mpc_u0_mps2,
-            "sigma_hat_mps2": cmd.sigma_hat_mps2,
-            "z_hat_mps": cmd.z_hat_mps,
-            "u_l1_mps2": cmd.u_l1_mps2,
+            "accel_mps2": cmd.u,
+            "mpc_u0_mps2": cmd.mpc_u0,
+            "sigma_hat_mps2": cmd.sigma_hat,
+            "z_hat_mps": cmd.z_hat,
+            "u_l1_mps2": cmd.u_l1,
             "x_plan": cmd.x_plan,
             "solve_time_s": cmd.solve_time_s,
             "solver_status": cmd.solver_status,
