@@ -395,6 +395,43 @@ def test_d_hat_is_G_sigma_and_recovers_the_acceleration():
     np.testing.assert_allclose(d, math.exp(-0.02) * true_accel, rtol=1e-7, atol=1e-9)
 
 
+
+@pytest.mark.parametrize("cutoff", [None, (2.0, 5.0, 5.0, 8.0)])
+def test_d_hat_filtered_filters_the_matched_channels_only(cutoff):
+    """``G [F σ̂_m; σ̂_um]``: with the identity filter it is ``d_hat`` exactly; with a filter
+    the matched channels are ``−u_L1`` and the unmatched ones are σ̂'s. ``mpc_d_hat`` is the one
+    the config names."""
+    x, u, sigma = _equilibrium()
+    raw_l1 = L1Adaptive(_config(cutoff_radps=cutoff), NOM, 0.02)
+    filt_l1 = L1Adaptive(_config(cutoff_radps=cutoff, int_estimate="filtered"), NOM, 0.02)
+    state = raw_l1.initial_state(x)
+    for k in range(4):
+        x = _simulate(x, u, lambda _t: sigma, k * 0.02, 0.02)
+        state = raw_l1.step(state, x, u)
+    G = raw_l1.G(x)
+    filtered = G @ np.concatenate([-state.u_l1, state.sigma_hat[4:]])
+    np.testing.assert_allclose(raw_l1.d_hat_filtered(state, x), filtered, rtol=1e-12)
+    np.testing.assert_array_equal(raw_l1.mpc_d_hat(state, x), raw_l1.d_hat(state, x))
+    np.testing.assert_array_equal(filt_l1.mpc_d_hat(state, x), raw_l1.d_hat_filtered(state, x))
+    if cutoff is None:
+        np.testing.assert_array_equal(raw_l1.d_hat_filtered(state, x), raw_l1.d_hat(state, x))
+    else:  # four steps of a 2-8 rad/s filter pass 15-50 % of the matched estimate
+        frac = -state.u_l1 / state.sigma_hat[:4]
+        assert np.all((frac > 0.1) & (frac < 0.6)), frac
+
+
+def test_translational_d_hat_filtered_is_minus_u_l1():
+    cfg = load_l1_config("gs_translational")
+    assert cfg.int_estimate == "filtered"  # the station's Int holds F σ̂ (docs/controllers.md)
+    l1 = L1Translational(cfg, 0.01)
+    states = _run_translational(l1, np.array([0.4, -0.3, -1.2]), np.zeros(3), 30)
+    s = states[-1]
+    np.testing.assert_array_equal(l1.d_hat_filtered(s), -s.u_l1)
+    np.testing.assert_array_equal(l1.mpc_d_hat(s), -s.u_l1)
+    np.testing.assert_array_equal(l1.d_hat(s), s.sigma_hat)
+    assert np.all(np.abs(s.u_l1) < np.abs(s.sigma_hat))  # filtered: smaller than σ̂
+
+
 # --------------------------------------------------------------------------- filter (eq. 13)
 
 

@@ -267,6 +267,18 @@ def _check_sample_time(sample_time_s: float) -> float:
     return T
 
 
+class _IntEstimate:
+    """``mpc_d_hat`` of both forms: the estimate the Int variant holds in the MPC's model."""
+
+    config: L1Config
+
+    def mpc_d_hat(self, state, x=None) -> Array:
+        """:meth:`d_hat` or :meth:`d_hat_filtered`, as ``config.int_estimate`` says."""
+        if self.config.int_estimate == "filtered":
+            return self.d_hat_filtered(state, x)
+        return self.d_hat(state, x)
+
+
 # --------------------------------------------------------------------------- full-state form
 
 
@@ -293,7 +305,7 @@ class L1State:
         return L1State(zeros, zeros, u0, False, x0)
 
 
-class L1Adaptive:
+class L1Adaptive(_IntEstimate):
     """The full-state L1 module, eqs. (6)–(9) and (13), on ``z = [v, ω]``.
 
     Parameters
@@ -450,13 +462,6 @@ class L1Adaptive:
         sigma = np.concatenate([-np.asarray(state.u_l1), state.sigma_hat[MATCHED_DIM:]])
         return self._G(self._measurement(x)) @ sigma
 
-    def mpc_d_hat(self, state: L1State, x: ArrayLike) -> Array:
-        """The estimate the Int variant holds in the MPC's model: :meth:`d_hat` or
-        :meth:`d_hat_filtered`, as ``config.int_estimate`` says."""
-        if self.config.int_estimate == "filtered":
-            return self.d_hat_filtered(state, x)
-        return self.d_hat(state, x)
-
     @staticmethod
     def uninitialized_state() -> L1State:
         """The state before the first measurement (Algorithms 1-2, line 1)."""
@@ -554,7 +559,7 @@ class L1TranslationalState:
         return L1TranslationalState(zeros, zeros, zeros, False, zeros, None)
 
 
-class L1Translational:
+class L1Translational(_IntEstimate):
     """The ground station's L1 module on ``z = v`` (Sec. IV-B): A = −2I, per-axis filters.
 
     Predictor (eq. 6 with the onboard controller's model ``v̇ = a``, ``G = I``):
@@ -679,13 +684,6 @@ class L1Translational:
         """The filtered estimate ``F σ̂ = −u_L1`` (eq. 13), world m/s² (``x`` is unused): every
         axis is matched, so the filter acts on all three."""
         return -np.asarray(state.u_l1)
-
-    def mpc_d_hat(self, state: L1TranslationalState, x: ArrayLike | None = None) -> Array:
-        """The estimate the Int variant holds in the MPC's model: :meth:`d_hat` or
-        :meth:`d_hat_filtered`, as ``config.int_estimate`` says."""
-        if self.config.int_estimate == "filtered":
-            return self.d_hat_filtered(state, x)
-        return self.d_hat(state, x)
 
     @staticmethod
     def uninitialized_state() -> L1TranslationalState:

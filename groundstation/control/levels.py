@@ -82,6 +82,14 @@ def _clock_kw(parts: LevelParts) -> dict:
     return {} if parts.clock is None else {"clock": parts.clock}
 
 
+def _mpc_config(parts: LevelParts, config_type: type, load: Callable):
+    """The level's MPC config: the one given, or loaded by name; the budget overridden."""
+    config = parts.mpc if isinstance(parts.mpc, config_type) else load(parts.mpc)
+    if parts.mpc_budget_s is not None:
+        config = dataclasses.replace(config, budget_s=parts.mpc_budget_s)
+    return config
+
+
 class FullStateLevel:
     """The simulation study's level (module docstring)."""
 
@@ -158,12 +166,7 @@ class FullStateLevel:
         if parts.knode is not None:
             # The model's own hover mass (FullStateLevel.reference_mass_kg).
             reference_mass_kg = hover_thrust_N(parts.knode, (0.0, 0.0, 1.0)) / nominal.gravity_mps2
-        if isinstance(parts.mpc, MpcConfig):
-            mpc_config = parts.mpc
-        else:
-            mpc_config = load_mpc_config(parts.mpc)
-        if parts.mpc_budget_s is not None:
-            mpc_config = dataclasses.replace(mpc_config, budget_s=parts.mpc_budget_s)
+        mpc_config = _mpc_config(parts, MpcConfig, load_mpc_config)
         l1 = None
         if parts.l1_config is not None:
             l1 = L1Adaptive(
@@ -244,12 +247,7 @@ class AccelLevel:
 
     @classmethod
     def build(cls, parts: LevelParts) -> AccelLevel:
-        if isinstance(parts.mpc, AccelMpcConfig):
-            mpc_config = parts.mpc
-        else:
-            mpc_config = load_accel_mpc_config(parts.mpc)
-        if parts.mpc_budget_s is not None:
-            mpc_config = dataclasses.replace(mpc_config, budget_s=parts.mpc_budget_s)
+        mpc_config = _mpc_config(parts, AccelMpcConfig, load_accel_mpc_config)
         l1 = None
         if parts.l1_config is not None:
             l1 = L1Translational(
