@@ -395,7 +395,6 @@ def test_d_hat_is_G_sigma_and_recovers_the_acceleration():
     np.testing.assert_allclose(d, math.exp(-0.02) * true_accel, rtol=1e-7, atol=1e-9)
 
 
-
 @pytest.mark.parametrize("cutoff", [None, (2.0, 5.0, 5.0, 8.0)])
 def test_d_hat_filtered_filters_the_matched_channels_only(cutoff):
     """``G [F σ̂_m; σ̂_um]``: with the identity filter it is ``d_hat`` exactly; with a filter
