@@ -31,7 +31,7 @@ bench: $(STAMP)
 # Regenerate the recorded flights that tests/test_replay.py replays (accepting a change in
 # control behaviour means running this and committing tests/data/replay).
 replay-logs: $(STAMP)
-	$(PY) -m groundstation.station.testlogs tests/data/replay
+	$(PY) -m groundstation.experiments.testlogs tests/data/replay
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

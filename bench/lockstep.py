@@ -66,11 +66,11 @@ def _cpu_s(pid: int | None = None) -> float:
 
 def in_process(periods: int) -> tuple[float, float]:
     """Speed-up of the bare core: hover at 1 m on a position + velocity setpoint."""
+    from firmware_sim.airframe import load_vehicle
+    from firmware_sim.commander import OffboardSetpoint
     from firmware_sim.emulator import EmulatorCore
     from firmware_sim.firmware import load_firmware
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.state import hover_state
-    from firmware_sim.vehicle import OffboardSetpoint
+    from quadcommon.state import hover_state
 
     core = EmulatorCore(load_vehicle("crazyflie_hil"), load_firmware("crazyflie"))
     core.reset(hover_state((0.0, 0.0, HOLD_Z_M)))
@@ -92,7 +92,7 @@ class LockstepClient:
         import zenoh
         from pymavlink import mavutil
 
-        from firmware_sim.mocap import zenoh_loopback_config
+        from quadcommon.zenoh_wire import zenoh_loopback_config
 
         self.ml = mavutil.mavlink
         self.addr = ("127.0.0.1", mavlink_port)
@@ -146,7 +146,7 @@ class LockstepClient:
     def fly(self, periods: int, emulator_pid: int | None = None) -> tuple[float, float, float]:
         """Arm, OFFBOARD, hold 1 m for ``periods``; returns (speed-up, CPU ms per period of
         this process and, if given, the emulator process, final z in m)."""
-        from firmware_sim.mocap import decode_pose_stamped
+        from quadcommon.pose_cdr import decode_pose_stamped
 
         ml, mav = self.ml, self.mav
         arm = mav.command_long_encode(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)

@@ -37,14 +37,14 @@ def _rate(step: Callable[[], None], n_steps: int, repeats: int) -> dict:
 
 
 def run(json_path: str | None = None, n_steps: int = N_STEPS, repeats: int = REPEATS) -> dict:
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.physics.integrators import dopri5_step
+    from firmware_sim.airframe import load_vehicle
     from firmware_sim.physics.rigid_body import rigid_body_xdot
     from firmware_sim.physics.rotors import allocate
     from firmware_sim.plant import Plant
-    from firmware_sim.rotation import omega_matrix, quat_to_rotmat
     from firmware_sim.scenario import Scenario, load_scenario
-    from firmware_sim.state import GRAVITY_MPS2, hover_state
+    from quadcommon.integrators import dopri5_step
+    from quadcommon.rotation import omega_matrix, quat_to_rotmat
+    from quadcommon.state import GRAVITY_MPS2, hover_state
 
     vehicle = load_vehicle("crazyflie_sim")
     x0 = hover_state((0.0, 0.0, 1.0))

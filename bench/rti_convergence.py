@@ -29,7 +29,7 @@ U_RANGE = np.array([0.575, 6e-3, 6e-3, 1.5e-3])  # thrust N, moments N·m (full_
 
 def capture(duration_s: float, every: int, knode: str | None) -> tuple[object, list[dict]]:
     """The IPOPT flight's MPC problems, every ``every``-th step, with IPOPT's answers."""
-    from firmware_sim.params import load_vehicle
+    from firmware_sim.airframe import load_vehicle
     from firmware_sim.scenario import load_scenario
     from groundstation.control.controllers import build_controller
     from groundstation.experiments.closed_loop import run_flight

@@ -143,7 +143,6 @@ def run(
     json_path: str | Path | None = None,
     keep_log: str | Path | None = None,
 ) -> dict:
-    from groundstation.logbook.run import open_run
     from groundstation.station.app import (
         free_port,
         start_emulator,
@@ -160,6 +159,7 @@ def run(
         open_station_log,
     )
     from groundstation.station.runner import fly_over_wire
+    from quadcommon.logbook.run import open_run
 
     zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
     cfg = station_config_for(

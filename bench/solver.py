@@ -57,7 +57,7 @@ def mpc_for(backend: str):
 
 def fly(ctrl, scenario: str, trajectory: str, duration_s: float):
     """One closed-loop flight of ``ctrl`` on the simulated Crazyflie (a ``FlightResult``)."""
-    from firmware_sim.params import load_vehicle
+    from firmware_sim.airframe import load_vehicle
     from firmware_sim.scenario import load_scenario
     from groundstation.experiments.closed_loop import run_flight
     from groundstation.reference import load_trajectory

@@ -13,7 +13,7 @@ solve is measured; the share of steps over the shipped config's budget is report
     .venv/bin/python bench/solver_fixed.py [--steps 60] [--ipopt-steps 30] [--hidden 32]
 
 First use compiles the stage functions (about a minute for 32 neurons); later runs load
-them from ``.cache/codegen``.
+them from the codegen cache.
 """
 
 from __future__ import annotations

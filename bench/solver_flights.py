@@ -46,7 +46,7 @@ TRAJECTORIES = (
 
 def config_digest(name: str) -> str:
     """SHA-256 of a named back-end's config file."""
-    from firmware_sim.config import find_config
+    from quadcommon.config import find_config
 
     return hashlib.sha256(find_config(BACKENDS[name], "mpc").read_bytes()).hexdigest()
 
@@ -110,7 +110,7 @@ def reference_rows(
 
 def check_flights(scenarios: tuple[str, ...], trajectories: tuple[str, ...]) -> None:
     """Exit with a message naming the first scenario or trajectory that does not exist."""
-    from firmware_sim.config import ConfigError, find_config
+    from quadcommon.config import ConfigError, find_config
 
     if not scenarios or not trajectories:
         raise SystemExit("--scenarios and --trajectories need at least one name each")

@@ -32,7 +32,8 @@ def main() -> int:
     ap.add_argument("--hidden", type=int, nargs="+", default=[0, 32, 56])
     args = ap.parse_args()
 
-    from groundstation.control import codegen, rti
+    from groundstation import codegen
+    from groundstation.control import rti
     from groundstation.control.controllers import load_nominal
     from groundstation.control.mpc import build_full_state_ocp, load_mpc_config
     from groundstation.models.knode_layout import KnodeLayout

@@ -9,7 +9,7 @@ leaving the socket) median, p90, p99 and max, the core's step time, and the dead
 miss over 60 s. The machine is shared and has 2 cores: the emulator takes one of them.
 
 As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
-(:class:`~groundstation.station.commands.BlipResumer`); the resumes are counted, and so is
+(:class:`~groundstation.cli.station_commands.BlipResumer`); the resumes are counted, and so is
 the CPU time the hypervisor took from the VM during the flight (``cpu_steal_s``, from
 ``/proc/stat``): the blips measured here were the emulator's own periods running 20-80 ms
 late, at the moments of steal. Each miss is attributed with a stall probe per CPU
@@ -49,6 +49,7 @@ def run(
 ) -> dict:
     """One benchmark flight (module docstring). ``pin``: the station on the last CPU, the
     emulator on the others (restored afterwards)."""
+    from groundstation.cli.station_commands import BlipResumer
     from groundstation.station.app import (
         free_port,
         start_emulator,
@@ -56,7 +57,6 @@ def run(
         stop_process,
         wait_for_port_owner,
     )
-    from groundstation.station.commands import BlipResumer
     from groundstation.station.config import load_station_config
     from groundstation.station.core import build_station_core
     from groundstation.station.recording import StationRecorder, open_station_log

@@ -26,7 +26,11 @@ import signal
 import sys
 import threading
 
-from firmware_sim.config import ConfigError
+from firmware_sim.emulator import Emulator, load_emulator_config
+from quadcommon.config import ConfigError
+from quadcommon.logbook.run import RunLog
+from quadcommon.mavlink_wire import parse_address
+from quadcommon.signing import SigningError, write_key_file
 
 log = logging.getLogger("firmware_sim")
 
@@ -53,8 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     """The emulator config: the file, then the command-line overrides."""
-    from firmware_sim.emulator import load_emulator_config
-
     cfg = load_emulator_config(args.config)
     top = {k: getattr(args, k) for k in ("vehicle", "firmware", "scenario") if getattr(args, k)}
     if args.lockstep:
@@ -74,8 +76,6 @@ def config_from_args(args: argparse.Namespace):
 
 
 def keygen(argv: list[str]) -> int:
-    from firmware_sim.signing import SigningError, write_key_file
-
     p = argparse.ArgumentParser(
         prog="firmware-sim keygen", description="write a new MAVLink 2 signing key file"
     )
@@ -93,10 +93,6 @@ def keygen(argv: list[str]) -> int:
 
 def _open_run_log(args, cfg):
     """The emulator's ``logs/<run-id>/``: configs and truth, every packet in the tlog."""
-    import dataclasses
-
-    from groundstation.logbook.run import RunLog
-
     runlog = RunLog(
         "emulator",
         root=args.log_dir,
@@ -133,9 +129,6 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     try:
-        from firmware_sim.emulator import Emulator
-        from firmware_sim.vehicle import parse_address
-
         cfg = config_from_args(args)
         parse_address(cfg.link.mavlink)
         emu = Emulator(cfg)
@@ -150,8 +143,6 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    from firmware_sim.signing import SigningError
-
     runlog = _open_run_log(args, cfg) if args.log_dir else None
     try:
         with emu:

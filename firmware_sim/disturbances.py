@@ -2,7 +2,7 @@
 
 Every source has one verb, ``wrench(t_s, x) -> Wrench``: the force on the centre of mass in
 the **world** frame (ENU, N) and the moment in the **body** frame (FLU, N·m), at time
-``t_s`` (s, the plant's clock) and state ``x`` (13, ``firmware_sim.state``). A source that is
+``t_s`` (s, the plant's clock) and state ``x`` (13, ``quadcommon.state``). A source that is
 naturally written in the body frame (side force, drag) rotates its force into the world frame
 with the state's quaternion, so the sum of any sources is just the sum of their wrenches.
 The plant calls the faster ``components(t_s, s)``, the same wrench as six plain floats.
@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT
+from quadcommon.config import STRICT
 
 __all__ = [
     "CRAZYFLIE_DRAG_COEFFICIENT_KG_PER_M",

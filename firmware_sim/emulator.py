@@ -56,26 +56,19 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.clock import IdleGc, LockstepClock, RealtimeClock
-from firmware_sim.config import STRICT, find_config, load_toml
+from firmware_sim.airframe import VehicleParams, load_vehicle
+from firmware_sim.clock import LockstepClock, RealtimeClock
+from firmware_sim.commander import Commander, CommanderParams, FlightMode, OffboardSetpoint
 from firmware_sim.firmware import Firmware, FirmwareOutput
 from firmware_sim.firmware.params import FirmwareParams, load_firmware
 from firmware_sim.mocap import MocapModel, MocapParams, MocapPublisher
-from firmware_sim.params import VehicleParams, load_vehicle
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario, load_scenario
-from firmware_sim.state import GRAVITY_MPS2, OMEGA, POS, QUAT, VEL, hover_state
-from firmware_sim.vehicle import (
-    Commander,
-    CommanderParams,
-    FlightMode,
-    LinkParams,
-    MavlinkEndpoint,
-    OffboardSetpoint,
-    TelemetryRates,
-    VehicleSnapshot,
-    specific_force_body,
-)
+from firmware_sim.telemetry import TelemetryRates, VehicleSnapshot, specific_force_body
+from firmware_sim.vehicle import LinkParams, MavlinkEndpoint
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.idle_gc import IdleGc
+from quadcommon.state import GRAVITY_MPS2, OMEGA, POS, QUAT, VEL, hover_state
 
 __all__ = [
     "Emulator",

@@ -34,35 +34,22 @@ The emulator releases samples at its plant ticks (2 ms), so delays are rounded u
 
 from __future__ import annotations
 
-import json
-import struct
 from collections import deque
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
+import zenoh
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim import frames
-from firmware_sim.config import STRICT
-from firmware_sim.rotation import quat_from_axis_angle, quat_multiply
-from firmware_sim.state import POS, QUAT
+from quadcommon.config import STRICT
+from quadcommon.pose_cdr import encode_pose
+from quadcommon.rotation import quat_from_axis_angle, quat_multiply
+from quadcommon.state import POS, QUAT
+from quadcommon.zenoh_wire import mocap_key, zenoh_loopback_config
 
-__all__ = [
-    "POSE_TYPE",
-    "MocapModel",
-    "MocapParams",
-    "MocapPublisher",
-    "PoseSample",
-    "decode_pose_stamped",
-    "encode_pose_stamped",
-    "mocap_key",
-    "zenoh_loopback_config",
-]
-
-#: ROS 2 type of the payload.
-POSE_TYPE = "geometry_msgs/msg/PoseStamped"
+__all__ = ["MocapModel", "MocapParams", "MocapPublisher", "PoseSample", "encode_pose_stamped"]
 
 
 @config_dataclass(config=STRICT)
@@ -94,11 +81,6 @@ class MocapParams:
     zenoh_config: str = ""
     """A Zenoh JSON5 config file to start from (TLS, authentication, access control);
     "" = none. Its endpoints and scouting are replaced by the settings above."""
-
-
-def mocap_key(body: str) -> str:
-    """Zenoh key expression of a body's pose stream."""
-    return f"mocap/{body}/pose"
 
 
 @dataclass(frozen=True)
@@ -172,106 +154,10 @@ class MocapModel:
         return out
 
 
-_TYPESTORE = None
-
-
-def _typestore():
-    global _TYPESTORE
-    if _TYPESTORE is None:
-        from rosbags.typesys import Stores, get_typestore
-
-        _TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
-    return _TYPESTORE
-
-
 def encode_pose_stamped(sample: PoseSample, frame_id: str = "world") -> bytes:
-    """CDR bytes of a ``geometry_msgs/msg/PoseStamped`` (ENU, quaternion x y z w)."""
-    ts = _typestore()
-    T = ts.types
-    sec, nanosec = divmod(round(sample.stamp_s * 1e9), 1_000_000_000)  # rounded to 1 ns
-    px, py, pz = (float(a) for a in sample.position_world_m)
-    qx, qy, qz, qw = (float(a) for a in frames.wxyz_to_xyzw(sample.q_wxyz))
-    msg = T[POSE_TYPE](
-        header=T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
-        ),
-        pose=T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=px, y=py, z=pz),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
-        ),
-    )
-    return bytes(ts.serialize_cdr(msg, POSE_TYPE))
-
-
-def decode_pose_stamped(payload: bytes) -> tuple[float, np.ndarray, np.ndarray, str]:
-    """(stamp_s, position_world_m, q_wxyz, frame_id) from CDR ``PoseStamped`` bytes.
-
-    The message has a fixed layout, so it is read with two ``struct`` calls rather than
-    rosbags' generic deserializer (which writes it): 5 µs against 90 µs, measured in the
-    ground station's Zenoh callback, on the mocap → setpoint latency path. XCDR1 (the
-    encoding ROS 2 and rosbags use): a 4-byte encapsulation header (``00 01``: little
-    endian, ``00 00``: big endian), then ``int32 sec``, ``uint32 nanosec``, the frame id as
-    ``uint32`` length (with its NUL) and bytes, padding to 8 bytes, seven ``float64``
-    (position x y z, orientation x y z w). Anything else raises ``ValueError``; the test
-    checks agreement with rosbags.
-    """
-    if len(payload) < 4 + 16 + 56:
-        raise ValueError(f"PoseStamped CDR needs at least 76 bytes, got {len(payload)}")
-    kind = payload[:2]
-    if kind == b"\x00\x01":
-        head, tail = _CDR_HEAD_LE, _CDR_POSE_LE
-    elif kind == b"\x00\x00":
-        head, tail = _CDR_HEAD_BE, _CDR_POSE_BE
-    else:
-        raise ValueError(f"not a plain CDR encapsulation: {bytes(kind).hex()}")
-    sec, nanosec, n_name = head.unpack_from(payload, 4)
-    end_name = 16 + n_name  # body offsets are counted from byte 4
-    if end_name + 56 > len(payload):
-        raise ValueError(f"frame_id of {n_name} bytes does not fit a {len(payload)}-byte pose")
-    if n_name == 0 or payload[end_name - 1] != 0:
-        raise ValueError("frame_id is not a NUL-terminated CDR string")
-    offset = 4 + ((end_name - 4 + 7) & ~7)
-    if len(payload) != offset + 56:
-        raise ValueError(f"PoseStamped CDR of {len(payload)} bytes, expected {offset + 56}")
-    frame_id = bytes(payload[16 : end_name - 1]).decode()
-    px, py, pz, qx, qy, qz, qw = tail.unpack_from(payload, offset)
-    return sec + nanosec * 1e-9, np.array([px, py, pz]), np.array([qw, qx, qy, qz]), frame_id
-
-
-_CDR_HEAD_LE, _CDR_HEAD_BE = struct.Struct("<iII"), struct.Struct(">iII")
-_CDR_POSE_LE, _CDR_POSE_BE = struct.Struct("<7d"), struct.Struct(">7d")
-
-
-def zenoh_loopback_config(
-    endpoint: str, role: Literal["listen", "connect"] = "listen", config_file: str = ""
-):
-    """A ``zenoh.Config`` for a peer with scouting off and one explicit endpoint.
-
-    Nothing else is listened on or connected to, so with a 127.0.0.1 endpoint (the default)
-    the session is loopback-only; another address must be asked for explicitly. With
-    ``config_file`` (JSON5), that file is the base: its TLS, authentication and access
-    control settings apply, while mode, endpoints and scouting are set as above.
-    """
-    import zenoh
-
-    conf = {
-        "mode": "peer",
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "listen": {"endpoints": [endpoint] if role == "listen" else []},
-        "connect": {"endpoints": [endpoint] if role == "connect" else []},
-    }
-    if not config_file:
-        return zenoh.Config.from_json5(json.dumps(conf))
-    try:
-        base = zenoh.Config.from_file(config_file)
-    except Exception as exc:  # zenoh raises its own ZError with the parser's message
-        raise ValueError(f"{config_file}: not a usable Zenoh config ({exc})") from None
-    base.insert_json5("mode", json.dumps(conf["mode"]))
-    base.insert_json5("scouting/multicast/enabled", "false")
-    base.insert_json5("scouting/gossip/enabled", "false")
-    base.insert_json5("listen/endpoints", json.dumps(conf["listen"]["endpoints"]))
-    base.insert_json5("connect/endpoints", json.dumps(conf["connect"]["endpoints"]))
-    return base
+    """CDR bytes of ``sample`` as a ``geometry_msgs/msg/PoseStamped`` (stamp rounded to 1 ns)."""
+    stamp_ns = round(sample.stamp_s * 1e9)
+    return encode_pose(stamp_ns, sample.position_world_m, sample.q_wxyz, frame_id)
 
 
 class MocapPublisher:
@@ -285,8 +171,6 @@ class MocapPublisher:
         self._pub = None
 
     def open(self) -> MocapPublisher:
-        import zenoh
-
         p = self.params
         self._session = zenoh.open(zenoh_loopback_config(p.zenoh, p.zenoh_role, p.zenoh_config))
         self._pub = self._session.declare_publisher(

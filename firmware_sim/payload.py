@@ -42,9 +42,9 @@ import numpy as np
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT
-from firmware_sim.physics.integrators import dopri5_step
-from firmware_sim.state import GRAVITY_MPS2
+from quadcommon.config import STRICT
+from quadcommon.integrators import dopri5_step
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = [
     "PayloadPiece",

@@ -2,7 +2,7 @@
 
 One step advances the state by ``dt_s`` (2 ms by default, the paper's Sec. IV-A) with the
 input ``u = [η, τx, τy, τz]`` held constant (zero-order hold), using the 5th-order
-Dormand–Prince solution (``firmware_sim.physics.integrators.dopri5_step``, the paper's
+Dormand–Prince solution (``quadcommon.integrators.dopri5_step``, the paper's
 "RK45" at a fixed step). The disturbance is evaluated at every Runge–Kutta stage, at the
 stage's time and state, so time- and state-dependent cases keep 5th order. While a payload
 hangs, its position and velocity are appended to the state (19 numbers) and integrated in
@@ -24,19 +24,19 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from firmware_sim.airframe import VehicleParams
 from firmware_sim.disturbances import Wrench
-from firmware_sim.params import VehicleParams
 from firmware_sim.payload import (
     PayloadState,
     attach_piece,
     cable_mode_amplification,
     cable_tension_N,
 )
-from firmware_sim.physics.integrators import dopri5_step_floats
 from firmware_sim.physics.rigid_body import RigidBody
 from firmware_sim.physics.rotors import MotorBank, allocate, mixer_matrix
 from firmware_sim.scenario import Scenario
-from firmware_sim.state import GRAVITY_MPS2, STATE_DIM, hover_state
+from quadcommon.integrators import dopri5_step_floats
+from quadcommon.state import GRAVITY_MPS2, STATE_DIM, hover_state
 
 __all__ = ["Plant"]
 

@@ -5,7 +5,7 @@ A scenario file has a ``name``, an optional ``description``, any number of
 :data:`firmware_sim.disturbances.DISTURBANCES` and that source's own keys) and an optional
 ``[payload]`` table (:class:`firmware_sim.payload.PayloadSchedule`, pieces as
 ``[[payload.pieces]]``). Everything is STRICT: an unknown key, a wrong type, a NaN or an
-unknown ``kind`` is a :class:`~firmware_sim.config.ConfigError` naming the file and key.
+unknown ``kind`` is a :class:`~quadcommon.config.ConfigError` naming the file and key.
 
 Example::
 
@@ -24,11 +24,11 @@ from typing import Any
 
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, ConfigError, find_config, parse_config
 from firmware_sim.disturbances import DISTURBANCES, Disturbance, DisturbanceSum
 from firmware_sim.payload import PayloadSchedule
+from quadcommon.config import STRICT, ConfigError, find_config, parse_config
 
-__all__ = ["Scenario", "load_scenario", "scenario_from_dict"]
+__all__ = ["Scenario", "first_payload_time_s", "load_scenario", "scenario_from_dict"]
 
 
 @config_dataclass(config=STRICT)
@@ -102,3 +102,12 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     return scenario_from_dict(data, str(path))
+
+
+def first_payload_time_s(name_or_path: str | Path) -> float | None:
+    """When the scenario's first payload piece attaches, s; None without a scenario or payload."""
+    if not name_or_path:
+        return None
+    sc = load_scenario(name_or_path)
+    pieces = getattr(getattr(sc, "payload", None), "pieces", None) or ()
+    return min((p.attach_time_s for p in pieces), default=None)

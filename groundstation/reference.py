@@ -62,8 +62,8 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
 
 __all__ = [
     "DEFAULT_DURATION_S",
@@ -573,7 +573,7 @@ def _cross(a: Array, b: Array) -> Array:
 def _rotmat_to_quat_batch(R: Array) -> Array:
     """Vectorised Shepperd: quaternions (K, 4), scalar first with w >= 0, of R (K, 3, 3).
 
-    Same branch choice as :func:`firmware_sim.rotation.rotmat_to_quat` (largest of
+    Same branch choice as :func:`quadcommon.rotation.rotmat_to_quat` (largest of
     ``4w², 4x², 4y², 4z²``) for accuracy near 180° rotations.
     """
     r00, r11, r22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from groundstation.control import codegen
+from groundstation import codegen
 from groundstation.control.accel_mpc import (
     AccelMpc,
     AccelMpcConfig,

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim.config import CONFIG_DIR, ConfigError
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
+from quadcommon.config import CONFIG_DIR, ConfigError
 
 GOOD_VEHICLE = (CONFIG_DIR / "vehicles" / "crazyflie_sim.toml").read_text()
 GOOD_SCENARIO = """

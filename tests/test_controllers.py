@@ -5,17 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.config import ConfigError
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
 from groundstation.control.controllers import (
     build_controller,
     controller_names,
     load_controller_config,
 )
-from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, run_flight
+from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
+from groundstation.experiments.closed_loop import run_flight
 from groundstation.experiments.knode_sim import load_sim_knode
 from groundstation.reference import load_trajectory
+from quadcommon.config import ConfigError
 
 PAPER_SIX = [
     "mpc",

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.disturbances import (
     CRAZYFLIE_DRAG_COEFFICIENT_KG_PER_M,
     DISTURBANCES,
@@ -17,11 +18,10 @@ from firmware_sim.disturbances import (
     SideForce,
     Wrench,
 )
-from firmware_sim.params import load_vehicle
 from firmware_sim.plant import Plant
-from firmware_sim.rotation import quat_from_axis_angle, quat_to_rotmat
 from firmware_sim.scenario import load_scenario
-from firmware_sim.state import GRAVITY_MPS2, hover_state
+from quadcommon.rotation import quat_from_axis_angle, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 TIMES_S = np.array([0.0, 0.37, 1.0, 2.5, 4.2, 7.77, 10.0, 14.99])
 

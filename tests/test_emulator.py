@@ -13,20 +13,17 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.commander import CommanderParams, FlightMode, OffboardSetpoint, Reject
 from firmware_sim.emulator import Emulator, EmulatorConfig, EmulatorCore
 from firmware_sim.firmware import load_firmware, matched_to
-from firmware_sim.mocap import MocapParams, decode_pose_stamped, zenoh_loopback_config
-from firmware_sim.params import load_vehicle
+from firmware_sim.mocap import MocapParams
 from firmware_sim.scenario import load_scenario
-from firmware_sim.state import hover_state
-from firmware_sim.vehicle import (
-    TYPE_MASK_ACCEL,
-    CommanderParams,
-    FlightMode,
-    LinkParams,
-    OffboardSetpoint,
-    Reject,
-)
+from firmware_sim.vehicle import LinkParams
+from quadcommon.mavlink_wire import TYPE_MASK_ACCEL
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.state import hover_state
+from quadcommon.zenoh_wire import zenoh_loopback_config
 
 ml = mavutil.mavlink
 PERIOD = 0.01
@@ -303,8 +300,8 @@ def test_cli_exits_cleanly_on_sigint_and_rejects_bad_config(tmp_path):
 
 
 def test_default_emulator_config_file_spells_out_the_schema_defaults(tmp_path):
-    from firmware_sim.config import CONFIG_DIR, ConfigError
     from firmware_sim.emulator import load_emulator_config
+    from quadcommon.config import CONFIG_DIR, ConfigError
 
     assert load_emulator_config("default") == EmulatorConfig()
     bad = tmp_path / "bad.toml"

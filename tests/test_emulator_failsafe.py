@@ -20,19 +20,19 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
-from firmware_sim.emulator import Emulator, EmulatorConfig
-from firmware_sim.mocap import MocapParams
-from firmware_sim.state import hover_state
-from firmware_sim.vehicle import (
-    TYPE_MASK_POS_VEL_ACCEL,
+from firmware_sim.commander import (
     Commander,
     CommanderParams,
     FlightMode,
-    LinkParams,
     OffboardSetpoint,
     Reject,
     Verdict,
 )
+from firmware_sim.emulator import Emulator, EmulatorConfig
+from firmware_sim.mocap import MocapParams
+from firmware_sim.vehicle import LinkParams
+from quadcommon.mavlink_wire import TYPE_MASK_POS_VEL_ACCEL
+from quadcommon.state import hover_state
 
 ml = mavutil.mavlink
 X1 = hover_state((0.0, 0.0, 1.0))

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.emulator import EmulatorCore
 from firmware_sim.firmware import matched_to
-from firmware_sim.params import load_vehicle
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import load_scenario
-from firmware_sim.state import hover_state
+from quadcommon.state import hover_state
 
 SCENARIO = """
 name = "two_pieces"

@@ -6,11 +6,11 @@ import socket
 
 import numpy as np
 
-from groundstation.logbook.run import open_run
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
 from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.runner import fly_over_wire
+from quadcommon.logbook.run import open_run
 
 
 def test_emulator_run_log_has_every_period_and_the_traffic(tmp_path):

@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 
-from firmware_sim import frames
-from firmware_sim.params import load_vehicle
-from firmware_sim.physics.integrators import dopri5_step, dopri5_step_floats
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.physics.rigid_body import RigidBody
 from firmware_sim.physics.rotors import MotorBank
-from firmware_sim.rotation import quat_from_axis_angle
+from quadcommon import frames
+from quadcommon.integrators import dopri5_step, dopri5_step_floats
+from quadcommon.rotation import quat_from_axis_angle
 
 
 def test_float_dopri5_equals_the_array_step_bit_for_bit():

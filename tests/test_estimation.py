@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from groundstation.experiments.estimation import run_estimation_study
+from groundstation.experiments.estimation_study import run_estimation_study
 from groundstation.experiments.knode_sim import load_sim_knode
 
 

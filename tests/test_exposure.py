@@ -159,7 +159,8 @@ def test_a_stranger_never_gets_telemetry_or_control(emulator_process):
 
 
 def _endpoint_pair(**link):
-    from firmware_sim.vehicle import Commander, CommanderParams, LinkParams, MavlinkEndpoint
+    from firmware_sim.commander import Commander, CommanderParams
+    from firmware_sim.vehicle import LinkParams, MavlinkEndpoint
 
     params = LinkParams(mavlink="udpin:127.0.0.1:0", **link)
     ep = MavlinkEndpoint(params, Commander(CommanderParams())).open()
@@ -177,7 +178,7 @@ def _deliver(ep, sock, data: bytes) -> None:
 
 @pytest.mark.parametrize("timeout_s", [0.0, 0.3])
 def test_a_silent_gcs_is_replaced_only_when_configured(timeout_s):
-    from firmware_sim.vehicle import Reject
+    from firmware_sim.commander import Reject
 
     ep, a, b = _endpoint_pair(gcs_timeout_s=timeout_s)
     mav = ml.MAVLink(None, 255, 190)

@@ -18,14 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.config import CONFIG_DIR
-from firmware_sim.mocap import (
-    MocapParams,
-    MocapPublisher,
-    PoseSample,
-    decode_pose_stamped,
-    zenoh_loopback_config,
-)
+from firmware_sim.mocap import MocapParams, MocapPublisher, PoseSample
+from quadcommon.config import CONFIG_DIR
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.zenoh_wire import zenoh_loopback_config
 
 EXAMPLE = CONFIG_DIR / "zenoh" / "tls_example.json5"
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.state import hover_state
-from groundstation.control import codegen
+from groundstation import codegen
 from groundstation.control.fallback import FallbackLadder, Plan
 from groundstation.control.mpc import FullStateMpc, MpcConfig
 from groundstation.models.nominal import NominalParams
+from quadcommon.state import hover_state
 
 NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 HOVER = np.array([NOMINAL.mass_kg * NOMINAL.gravity_mps2, 0.0, 0.0, 0.0])

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.config import CONFIG_DIR, ConfigError
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.firmware import (
     Firmware,
     FirmwareState,
@@ -25,11 +25,11 @@ from firmware_sim.firmware.attitude import (
 )
 from firmware_sim.firmware.mellinger import MellingerState, mellinger_update
 from firmware_sim.firmware.params import FirmwareParams
-from firmware_sim.params import load_vehicle
 from firmware_sim.physics.rotors import rotor_wrench
 from firmware_sim.plant import Plant
-from firmware_sim.rotation import quat_from_axis_angle, quat_multiply, quat_to_rotmat
-from firmware_sim.state import GRAVITY_MPS2, hover_state
+from quadcommon.config import CONFIG_DIR, ConfigError
+from quadcommon.rotation import quat_from_axis_angle, quat_multiply, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 G = GRAVITY_MPS2
 

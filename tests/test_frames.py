@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim import frames
-from firmware_sim.rotation import quat_from_axis_angle, quat_from_yaw, quat_to_rotmat
+from quadcommon import frames
+from quadcommon.rotation import quat_from_axis_angle, quat_from_yaw, quat_to_rotmat
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 vec3 = st.tuples(finite, finite, finite)

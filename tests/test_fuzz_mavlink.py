@@ -24,21 +24,12 @@ from hypothesis import strategies as st
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
+from firmware_sim.commander import Commander, CommanderParams, FlightMode, OffboardSetpoint, Reject
 from firmware_sim.emulator import Emulator, EmulatorConfig
 from firmware_sim.mocap import MocapParams
-from firmware_sim.state import hover_state
-from firmware_sim.vehicle import (
-    TYPE_MASK_ACCEL,
-    TYPE_MASK_POS_VEL_ACCEL,
-    Commander,
-    CommanderParams,
-    FlightMode,
-    LinkParams,
-    MavlinkEndpoint,
-    OffboardSetpoint,
-    Reject,
-    setpoint_from_mavlink,
-)
+from firmware_sim.vehicle import LinkParams, MavlinkEndpoint, setpoint_from_mavlink
+from quadcommon.mavlink_wire import TYPE_MASK_ACCEL, TYPE_MASK_POS_VEL_ACCEL
+from quadcommon.state import hover_state
 
 ml = mavutil.mavlink
 X1 = hover_state((0.0, 0.0, 1.0))

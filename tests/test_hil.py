@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import math
 
-from firmware_sim.config import find_config
 from groundstation.experiments.hil import HIL_COLUMNS, load_hil_config, run_hil_study
 from groundstation.experiments.results import read_rows
-from groundstation.logbook.run import open_run
+from quadcommon.config import find_config
+from quadcommon.logbook.run import open_run
 
 
 def test_quick_hil_study_writes_the_documented_outputs_and_resumes(tmp_path, monkeypatch):

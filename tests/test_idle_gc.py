@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gc
 
-from firmware_sim.clock import IdleGc
+from quadcommon.idle_gc import IdleGc
 
 
 class _Cycle:

@@ -11,10 +11,6 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.config import ConfigError
-from firmware_sim.physics.integrators import dopri5_step
-from firmware_sim.rotation import quat_from_axis_angle, quat_to_rotmat
-from firmware_sim.state import GRAVITY_MPS2, STATE_DIM
 from groundstation.control.l1 import (
     Z_ROWS,
     L1Adaptive,
@@ -28,6 +24,10 @@ from groundstation.control.l1 import (
     lowpass_step,
 )
 from groundstation.models.nominal import NUMPY, NominalParams, quadrotor_xdot
+from quadcommon.config import ConfigError
+from quadcommon.integrators import dopri5_step
+from quadcommon.rotation import quat_from_axis_angle, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, STATE_DIM
 
 NOM = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 M, J = NOM.mass_kg, np.array(NOM.inertia_diag_kgm2)
@@ -683,7 +683,7 @@ def test_closed_form_dopri5_of_a_linear_ode_equals_the_stage_by_stage_step():
     """The L1 predictor's linear ODE y' = r(t) + a ⊙ y: the closed-form Dormand–Prince step
     and :func:`dopri5_step` agree to rounding, for tabulated and for constant forcing, and
     both match the exact solution to the method's order for a smooth r."""
-    from firmware_sim.physics.integrators import DP5_NODES, LinearDopri5, dopri5_step
+    from quadcommon.integrators import DP5_NODES, LinearDopri5, dopri5_step
 
     rng = np.random.default_rng(5)
     h = 0.01

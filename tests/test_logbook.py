@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.mocap import PoseSample, decode_pose_stamped, encode_pose_stamped
-from groundstation.logbook import (
+from firmware_sim.mocap import PoseSample, encode_pose_stamped
+from quadcommon.logbook import (
     CorruptLogWarning,
     McapLogWriter,
     PoseStamped,
@@ -38,8 +38,9 @@ from groundstation.logbook import (
     read_tlog,
     recover_mcap,
 )
-from groundstation.logbook import manifest as manifest_mod
-from groundstation.logbook.tlog import SETUP_SIGNING_ID, TlogWriter, mavlink
+from quadcommon.logbook import manifest as manifest_mod
+from quadcommon.logbook.tlog import SETUP_SIGNING_ID, TlogWriter, mavlink
+from quadcommon.pose_cdr import decode_pose_stamped
 
 PROJECT_DIR = Path(__file__).resolve().parents[1]
 
@@ -375,8 +376,8 @@ def test_tlog_truncated_or_flipped_is_read_up_to_the_damage():
 CHILD = textwrap.dedent(
     """
     import sys, time
-    from groundstation.logbook import RunLog
-    from groundstation.logbook.tlog import mavlink
+    from quadcommon.logbook import RunLog
+    from quadcommon.logbook.tlog import mavlink
 
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     log = RunLog("test", root=sys.argv[1], run_id="killed", flush_interval_s=0.5).open()
@@ -761,7 +762,7 @@ def test_run_ids_kinds_and_damaged_run_directories(tmp_path):
 
 _FIRST_POSE = """
 import sys
-from groundstation.logbook.run import RunLog
+from quadcommon.logbook.run import RunLog
 from groundstation.station.recording import StationRecorder
 log = RunLog("test", root=sys.argv[1]).open()
 rec = StationRecorder(log)

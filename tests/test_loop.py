@@ -13,19 +13,19 @@ import dataclasses
 import numpy as np
 import pytest
 
-from firmware_sim.config import ConfigError
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from groundstation.control.controllers import build_controller
 from groundstation.control.l1 import L1Translational, adaptation_gain, load_l1_config
 from groundstation.control.levels import LEVELS, AccelReference
+from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.control.loop import Controller, ResidualWeights
 from groundstation.control.mpc import MpcSolution
-from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S
 from groundstation.experiments.knode_sim import load_sim_knode
 from groundstation.models.knode import load_model
 from groundstation.reference import flat_to_state, load_trajectory
 from groundstation.station.config import DEFAULT_GS_MODEL, load_station_config
 from groundstation.station.core import build_station_controller
+from quadcommon.config import ConfigError
 
 T = 0.01
 

@@ -11,18 +11,12 @@ import numpy as np
 import pytest
 
 from firmware_sim.emulator import Emulator, EmulatorConfig
-from firmware_sim.mocap import (
-    MocapModel,
-    MocapParams,
-    PoseSample,
-    decode_pose_stamped,
-    encode_pose_stamped,
-    mocap_key,
-    zenoh_loopback_config,
-)
-from firmware_sim.rotation import quat_from_axis_angle
-from firmware_sim.state import hover_state
+from firmware_sim.mocap import MocapModel, MocapParams, PoseSample, encode_pose_stamped
 from firmware_sim.vehicle import LinkParams
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.rotation import quat_from_axis_angle
+from quadcommon.state import hover_state
+from quadcommon.zenoh_wire import mocap_key, zenoh_loopback_config
 
 
 def free_tcp_port() -> int:
@@ -181,7 +175,7 @@ def test_realtime_mocap_rate_is_100hz_over_10s():
 
 
 def _rosbags_pose(stamp_s, p, q_xyzw, frame_id, little_endian=True) -> bytes:
-    from firmware_sim.mocap import POSE_TYPE, _typestore
+    from quadcommon.pose_cdr import POSE_TYPE, _typestore
 
     ts = _typestore()
     T = ts.types
@@ -204,7 +198,7 @@ def _rosbags_pose(stamp_s, p, q_xyzw, frame_id, little_endian=True) -> bytes:
 def test_struct_decoder_agrees_with_rosbags(little_endian):
     """The fixed-layout decoder against rosbags' generic one: frame ids of every length
     (each padding), both byte orders, negative and huge values; truncation is an error."""
-    from firmware_sim.mocap import POSE_TYPE, _typestore
+    from quadcommon.pose_cdr import POSE_TYPE, _typestore
 
     rng = np.random.default_rng(3)
     ts = _typestore()

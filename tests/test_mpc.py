@@ -8,9 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from firmware_sim.config import ConfigError
-from firmware_sim.physics.integrators import rk4_step
-from firmware_sim.state import hover_state
 from groundstation.control.fallback import Plan, shift_plan
 from groundstation.control.mpc import (
     FullStateMpc,
@@ -21,6 +18,9 @@ from groundstation.control.mpc import (
 )
 from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
 from groundstation.models.nominal import NominalParams, quadrotor_xdot
+from quadcommon.config import ConfigError
+from quadcommon.integrators import rk4_step
+from quadcommon.state import hover_state
 
 NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 HOVER_N = NOMINAL.mass_kg * NOMINAL.gravity_mps2

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.payload import (
     PayloadPiece,
     PayloadSchedule,
@@ -17,10 +17,10 @@ from firmware_sim.payload import (
     cable_tension_N,
     pendulum_period_s,
 )
-from firmware_sim.physics.integrators import dopri5_step
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario, load_scenario
-from firmware_sim.state import GRAVITY_MPS2, hover_state
+from quadcommon.integrators import dopri5_step
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 G = GRAVITY_MPS2
 

@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.params import load_vehicle
-from firmware_sim.physics.integrators import dopri5_step
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.physics.rigid_body import RigidBody, rigid_body_xdot
 from firmware_sim.plant import Plant
-from firmware_sim.rotation import quat_from_axis_angle, quat_to_rotmat
-from firmware_sim.state import GRAVITY_MPS2, hover_state
+from quadcommon.integrators import dopri5_step
+from quadcommon.rotation import quat_from_axis_angle, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 G = GRAVITY_MPS2
 # A full, non-diagonal inertia (Förster's Crazyflie 2.0 identification, off-diagonals included).

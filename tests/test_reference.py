@@ -9,18 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from firmware_sim.config import CONFIG_DIR, ConfigError, parse_config
-from firmware_sim.params import load_vehicle
-from firmware_sim.physics.integrators import dopri5_step
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.physics.rigid_body import rigid_body_xdot
-from firmware_sim.rotation import (
-    omega_matrix,
-    quat_from_axis_angle,
-    quat_to_rotmat,
-    rotmat_to_quat,
-    vee,
-)
-from firmware_sim.state import GRAVITY_MPS2, hover_state
 from groundstation.metrics import tracking_metrics
 from groundstation.models.nominal import NominalParams, quadrotor_xdot
 from groundstation.reference import (
@@ -43,6 +33,16 @@ from groundstation.reference import (
     sample_flat,
     smootherstep7,
 )
+from quadcommon.config import CONFIG_DIR, ConfigError, parse_config
+from quadcommon.integrators import dopri5_step
+from quadcommon.rotation import (
+    omega_matrix,
+    quat_from_axis_angle,
+    quat_to_rotmat,
+    rotmat_to_quat,
+    vee,
+)
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 MASS_KG = 0.04
 J_DIAG = np.diag([1.43e-5, 1.43e-5, 2.89e-5])

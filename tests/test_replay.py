@@ -20,19 +20,19 @@ import pytest
 from firmware_sim.emulator import EmulatorConfig
 from groundstation.cli import main as gs_main
 from groundstation.control.fingerprint import compute_fingerprint, fingerprint_differences
-from groundstation.logbook.run import open_run
+from groundstation.experiments.inproc import fly_in_process
+from groundstation.experiments.testlogs import VARIANTS
 from groundstation.models.knode import load_model, save_model
 from groundstation.models.knode_layout import pack_theta, unpack_theta
 from groundstation.station.config import dataclass_from_dict, station_config_from_dict
 from groundstation.station.core import build_station_core
-from groundstation.station.inproc import fly_in_process
 from groundstation.station.recording import STEP_TOPIC
 from groundstation.station.replay import (
     FLOAT32_FLOOR_MPS2,
     replay_run,
     setpoint_tolerance,
 )
-from groundstation.station.testlogs import VARIANTS
+from quadcommon.logbook.run import open_run
 
 DATA = Path(__file__).parent / "data" / "replay"
 NAMES = [v[0] for v in VARIANTS]
@@ -207,7 +207,7 @@ _WRITER = textwrap.dedent(
     from firmware_sim.emulator import load_emulator_config
     from groundstation.station.config import load_station_config
     from groundstation.station.core import build_station_core
-    from groundstation.station.inproc import fly_in_process
+    from groundstation.experiments.inproc import fly_in_process
     from groundstation.station.recording import StationRecorder, open_station_log
     c = load_station_config()
     c = dataclasses.replace(c, controller="l1_mpc")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from groundstation.station.testlogs import VARIANTS
+from groundstation.experiments.testlogs import VARIANTS
 
 DATA = Path(__file__).parent / "data" / "replay"
 

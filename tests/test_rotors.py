@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.physics.rotors import (
     MotorBank,
     allocate,
@@ -16,7 +16,7 @@ from firmware_sim.physics.rotors import (
     rotor_wrench,
 )
 from firmware_sim.plant import Plant
-from firmware_sim.state import GRAVITY_MPS2, hover_state
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 G = GRAVITY_MPS2
 

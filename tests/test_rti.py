@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import os
 import warnings
 
 import numpy as np
 import pytest
 
-from firmware_sim.physics.integrators import rk4_step
-from firmware_sim.state import hover_state
-from groundstation.control import codegen
+from groundstation import codegen
 from groundstation.control.mpc import FullStateMpc, MpcConfig
 from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
 from groundstation.models.nominal import NominalParams, quadrotor_xdot
 from groundstation.reference import Circle, reference_horizon
+from quadcommon.integrators import rk4_step
+from quadcommon.state import hover_state
 
 NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 TRUE = NominalParams(mass_kg=0.04, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
@@ -198,11 +197,17 @@ def test_a_failing_compiler_is_a_clear_error(monkeypatch, tmp_path):
         FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=1))
 
 
-def test_default_cache_dir_is_in_the_repo(monkeypatch):
+def test_default_cache_dir_is_the_users_xdg_cache(monkeypatch, tmp_path):
+    """No env override: ``$XDG_CACHE_HOME/l1-knode-mpc/codegen``, else under ``~/.cache``;
+    ``L1KNODE_CACHE_DIR`` wins over both."""
     monkeypatch.delenv(codegen.CACHE_ENV_VAR, raising=False)
-    d = codegen.cache_dir()
-    assert d.parts[-2:] == (".cache", "codegen")
-    assert os.path.isdir(d.parents[1] / "groundstation")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert codegen.cache_dir() == tmp_path / "l1-knode-mpc" / "codegen"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert codegen.cache_dir() == tmp_path / "home" / ".cache" / "l1-knode-mpc" / "codegen"
+    monkeypatch.setenv(codegen.CACHE_ENV_VAR, str(tmp_path / "override"))
+    assert codegen.cache_dir() == tmp_path / "override"
 
 
 @pytest.mark.parametrize("condensing", ["numpy", "compiled"])

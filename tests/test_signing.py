@@ -16,7 +16,10 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
 from firmware_sim import cli
-from firmware_sim.signing import (
+from firmware_sim.commander import Commander, CommanderParams
+from firmware_sim.vehicle import LinkParams, MavlinkEndpoint
+from quadcommon.mavlink_wire import TYPE_MASK_ACCEL
+from quadcommon.signing import (
     NEW_STREAM_MAX_AGE,
     SignatureReject,
     Signing,
@@ -27,14 +30,7 @@ from firmware_sim.signing import (
     timestamp_now,
     write_key_file,
 )
-from firmware_sim.state import hover_state
-from firmware_sim.vehicle import (
-    TYPE_MASK_ACCEL,
-    Commander,
-    CommanderParams,
-    LinkParams,
-    MavlinkEndpoint,
-)
+from quadcommon.state import hover_state
 
 ml = mavutil.mavlink
 KEY = bytes(range(32))

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.mocap import decode_pose_stamped, zenoh_loopback_config
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.zenoh_wire import zenoh_loopback_config
 
 mavsdk = pytest.importorskip("mavsdk", reason="the mavsdk package (v4, dev extra) is needed")
 

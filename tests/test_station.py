@@ -12,12 +12,13 @@ from hypothesis import strategies as st
 
 from firmware_sim.emulator import load_emulator_config
 from groundstation.control.limits import limit_acceleration, tilt_rad
+from groundstation.experiments.inproc import fly_in_process
+from groundstation.link.samples import PoseSample
 from groundstation.metrics import recovery_time_s
 from groundstation.reference import load_trajectory
 from groundstation.station.config import load_station_config
-from groundstation.station.core import PoseSample, StationInputs, build_station_core
+from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
-from groundstation.station.inproc import fly_in_process
 from groundstation.station.mission import Mission
 from groundstation.station.watchdog import MocapWatchdog
 
@@ -307,7 +308,7 @@ def test_a_hold_nobody_resumes_ends_in_a_landing():
 
 
 def test_the_demo_operator_resumes_blips_but_not_outages_or_operator_holds():
-    from groundstation.station.commands import BlipResumer
+    from groundstation.cli.station_commands import BlipResumer
 
     core = build_station_core(_short_config("l1_mpc", duration_s=10.0))
     op = BlipResumer(core, max_blip_s=0.25)

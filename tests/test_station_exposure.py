@@ -29,15 +29,15 @@ from test_signing import KEY, OTHER_KEY, signed_mav, with_timestamp
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
-from firmware_sim.signing import SignatureReject, Signing, load_key, strip_signature, write_key_file
 from groundstation.dashboard.station import StationDashboard
 from groundstation.link.mavlink_client import MavlinkClient
-from groundstation.logbook.run import open_run
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
 from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.recording import StationRecorder, open_station_log
 from groundstation.station.runner import LinkError, fly_over_wire
+from quadcommon.logbook.run import open_run
+from quadcommon.signing import SignatureReject, Signing, load_key, strip_signature, write_key_file
 
 ml = mavutil.mavlink
 TCP_ESTABLISHED = "01"

@@ -45,9 +45,10 @@ from groundstation.link.mocap_subscriber import (
     MocapSubscriber,
     validate_pose,
 )
+from groundstation.link.samples import PoseSample
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
 from groundstation.station.config import load_station_config
-from groundstation.station.core import PoseSample, StationInputs, build_station_core
+from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.runner import fly_over_wire
 
 ml = mavutil.mavlink

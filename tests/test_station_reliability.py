@@ -43,9 +43,10 @@ from groundstation.control.levels import AccelReference
 from groundstation.control.limits import tilt_rad
 from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.link.mocap_subscriber import MocapSubscriber
+from groundstation.link.samples import ImuSample, PoseSample
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
 from groundstation.station.config import load_station_config
-from groundstation.station.core import ImuSample, PoseSample, StationInputs, build_station_core
+from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.runner import fly_over_wire
 
 ml = mavutil.mavlink

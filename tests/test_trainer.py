@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from firmware_sim.state import GRAVITY_MPS2
 from groundstation.learning.dataset import FlightData, synthetic_accel_flight
 from groundstation.learning.train import (
     SOLVERS,
@@ -25,6 +24,7 @@ from groundstation.learning.train import (
     train_knode,
 )
 from groundstation.models.knode import KnodeResidual, double_integrator_xdot, layout_for
+from quadcommon.state import GRAVITY_MPS2
 
 K_THRUST = 0.032 / 0.034  # believed / true mass: d_z = (K − 1)(a_z + g)
 

@@ -8,9 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from firmware_sim.config import ConfigError
-from firmware_sim.physics.integrators import dopri5_step
-from firmware_sim.state import GRAVITY_MPS2
 from groundstation.learning.dataset import (
     FlightData,
     make_windows,
@@ -35,6 +32,9 @@ from groundstation.models.knode import (
     save_model,
 )
 from groundstation.models.nominal import NominalParams, quadrotor_xdot, torch_ops
+from quadcommon.config import ConfigError
+from quadcommon.integrators import dopri5_step
+from quadcommon.state import GRAVITY_MPS2
 
 NOMINAL = NominalParams(mass_kg=0.03, inertia_diag_kgm2=(1.43e-5, 1.43e-5, 2.89e-5))
 TRUE_MASS_KG = 0.04

@@ -13,22 +13,13 @@ import pytest
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
 
-from firmware_sim import frames
-from firmware_sim.rotation import quat_from_axis_angle
-from firmware_sim.state import hover_state
-from firmware_sim.vehicle import (
-    TYPE_MASK_ACCEL,
-    TYPE_MASK_POS_VEL_ACCEL,
-    Commander,
-    CommanderParams,
-    FlightMode,
-    LinkParams,
-    MavlinkEndpoint,
-    Reject,
-    TelemetryRates,
-    TelemetryScheduler,
-    VehicleSnapshot,
-)
+from firmware_sim.commander import Commander, CommanderParams, FlightMode, Reject
+from firmware_sim.telemetry import TelemetryRates, TelemetryScheduler, VehicleSnapshot
+from firmware_sim.vehicle import LinkParams, MavlinkEndpoint
+from quadcommon import frames
+from quadcommon.mavlink_wire import TYPE_MASK_ACCEL, TYPE_MASK_POS_VEL_ACCEL
+from quadcommon.rotation import quat_from_axis_angle
+from quadcommon.state import hover_state
 
 ml = mavutil.mavlink
 X0 = hover_state((0.0, 0.0, 1.0))
@@ -335,7 +326,7 @@ def test_only_the_first_gcs_gets_telemetry_and_commands(link):
 def test_offboard_loss_failsafe_levels_holds_then_lands():
     p = CommanderParams(offboard_loss_timeout_s=0.5, land_after_s=1.0)
     c = Commander(p)
-    from firmware_sim.vehicle import OffboardSetpoint
+    from firmware_sim.commander import OffboardSetpoint
 
     c.arm(0.0, X0)
     c.submit_setpoint(0.0, OffboardSetpoint(np.zeros(3)))
@@ -355,7 +346,7 @@ def test_offboard_loss_failsafe_levels_holds_then_lands():
 
 def test_px4_order_stream_then_mode_then_arm():
     """Stream while disarmed, switch to offboard, then arm: it holds until an armed setpoint."""
-    from firmware_sim.vehicle import OffboardSetpoint
+    from firmware_sim.commander import OffboardSetpoint
 
     c = Commander(CommanderParams())
     x = hover_state((0.5, -0.5, 0.0))

@@ -29,7 +29,8 @@ from firmware_sim.firmware.mellinger import (
     mellinger_update,
 )
 from firmware_sim.firmware.params import FirmwareParams, load_firmware, matched_to
-from firmware_sim.state import GRAVITY_MPS2
+from firmware_sim.physics.rotors import mixer_matrix  # the plant's rotor layout
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = [
     "Firmware",
@@ -74,8 +75,6 @@ class _Mixer:
     """
 
     def __init__(self, params: FirmwareParams) -> None:
-        from firmware_sim.physics.rotors import mixer_matrix  # the plant's rotor layout
-
         m = params.motors
         self._b_inv = np.linalg.inv(mixer_matrix(m))
         self._k_f = m.k_f_N_per_radps2

@@ -29,8 +29,8 @@ import numpy as np
 
 from firmware_sim.firmware.mellinger import clip3, cross3
 from firmware_sim.firmware.params import AttitudeGains, RateGains
-from firmware_sim.rotation import quat_conjugate, quat_multiply
-from firmware_sim.state import OMEGA, QUAT
+from quadcommon.rotation import quat_conjugate, quat_multiply
+from quadcommon.state import OMEGA, QUAT
 
 __all__ = ["AttitudeState", "attitude_error_body", "attitude_update", "rate_update"]
 

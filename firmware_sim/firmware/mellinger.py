@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_sim.firmware.params import MellingerGains
-from firmware_sim.rotation import quat_to_rotmat, rotmat_to_quat
-from firmware_sim.state import GRAVITY_MPS2, POS, QUAT, VEL
+from quadcommon.rotation import quat_to_rotmat, rotmat_to_quat
+from quadcommon.state import GRAVITY_MPS2, POS, QUAT, VEL
 
 __all__ = [
     "MellingerState",

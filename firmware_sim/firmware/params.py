@@ -23,8 +23,8 @@ from typing import Annotated
 from pydantic import Field
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.params import RotorParams, VehicleParams
+from firmware_sim.airframe import RotorParams, VehicleParams
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = [
     "AttitudeGains",

@@ -1,6 +1,6 @@
 """The true rigid-body quadrotor: the paper's eq. (1)-(2) plus an external wrench.
 
-With ``x = [p, v, q_wxyz, ω_body]`` and ``u = [η, τx, τy, τz]`` (``firmware_sim.state``)::
+With ``x = [p, v, q_wxyz, ω_body]`` and ``u = [η, τx, τy, τz]`` (``quadcommon.state``)::
 
     ṗ = v
     m v̇ = −m g e3 + R(q) e3 η + F_world          eq. (1), plus the external force
@@ -28,8 +28,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from firmware_sim.rotation import omega_matrix, quat_to_rotmat
-from firmware_sim.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
+from quadcommon.rotation import omega_matrix, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
 
 __all__ = ["RigidBody", "check_inertia", "rigid_body_xdot"]
 

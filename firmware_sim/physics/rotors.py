@@ -39,7 +39,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from firmware_sim.params import RotorParams
+from firmware_sim.airframe import RotorParams
 
 __all__ = [
     "SPIN_CLOCKWISE",

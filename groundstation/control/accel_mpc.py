@@ -35,8 +35,6 @@ import numpy as np
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.state import GRAVITY_MPS2
 from groundstation.control.mpc import (
     MpcCore,
     MpcSolution,
@@ -45,6 +43,8 @@ from groundstation.control.mpc import (
     rk4_discretize,
 )
 from groundstation.models.knode_layout import KnodeLayout, residual_casadi_function
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = ["AccelMpc", "AccelMpcConfig", "build_accel_ocp", "load_accel_mpc_config"]
 

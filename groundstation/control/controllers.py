@@ -27,7 +27,6 @@ from typing import Annotated, Literal
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import CONFIG_DIR, STRICT, ConfigError, find_config, load_toml
 from groundstation.control.accel_mpc import AccelMpcConfig
 from groundstation.control.levels import LEVELS, LevelParts
 from groundstation.control.loop import Controller, ResidualWeights
@@ -35,6 +34,7 @@ from groundstation.control.mpc import MpcConfig
 from groundstation.learning.online import OnlineLearner, load_online_config
 from groundstation.models.knode import KnodeModel, NumpyResidual
 from groundstation.models.nominal import NominalParams
+from quadcommon.config import CONFIG_DIR, STRICT, ConfigError, find_config, load_toml
 
 __all__ = [
     "L1_MODES",

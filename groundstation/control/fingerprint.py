@@ -30,8 +30,8 @@ import casadi as ca
 import numpy as np
 import torch
 
-from groundstation.control.codegen import compiler_version, cpu_identity, find_compiler
-from groundstation.control.codegen import flags_override as codegen_flags_override
+from groundstation.codegen import compiler_version, cpu_identity, find_compiler
+from groundstation.codegen import flags_override as codegen_flags_override
 
 __all__ = [
     "FINGERPRINT_VERSION",

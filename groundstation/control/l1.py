@@ -66,11 +66,11 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.physics.integrators import DP5_NODES, Derivative, LinearDopri5, dopri5_step
-from firmware_sim.rotation import quat_to_rotmat
-from firmware_sim.state import INPUT_DIM, OMEGA, QUAT, STATE_DIM, VEL
 from groundstation.models.nominal import NUMPY, NominalParams, quadrotor_xdot
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.integrators import DP5_NODES, Derivative, LinearDopri5, dopri5_step
+from quadcommon.rotation import quat_to_rotmat
+from quadcommon.state import INPUT_DIM, OMEGA, QUAT, STATE_DIM, VEL
 
 __all__ = [
     "FULL_DIM",
@@ -205,7 +205,7 @@ def project_box(sigma: Array, bound: Array | None) -> Array:
     return np.clip(sigma, -bound, bound)
 
 
-# Stage times of the Dormand–Prince step, as fractions of the step (firmware_sim integrators).
+# Stage times of the Dormand–Prince step, as fractions of the step (quadcommon.integrators).
 _DP5_NODES = np.array(DP5_NODES)
 
 

@@ -27,7 +27,6 @@ from typing import ClassVar
 
 import numpy as np
 
-from firmware_sim.state import INPUT_DIM, STATE_DIM
 from groundstation.control.accel_mpc import AccelMpc, AccelMpcConfig, load_accel_mpc_config
 from groundstation.control.l1 import (
     FULL_DIM,
@@ -43,6 +42,7 @@ from groundstation.models.knode import KnodeModel, double_integrator_xdot, hover
 from groundstation.models.knode_layout import KnodeLayout
 from groundstation.models.nominal import CASADI, NominalParams, quadrotor_xdot, torch_ops
 from groundstation.reference import Trajectory, reference_horizon
+from quadcommon.state import INPUT_DIM, STATE_DIM
 
 __all__ = ["LEVELS", "AccelLevel", "AccelReference", "FullStateLevel", "LevelParts"]
 

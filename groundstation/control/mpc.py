@@ -55,11 +55,11 @@ import numpy as np
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
-from firmware_sim.state import INPUT_DIM, STATE_DIM
 from groundstation.control.fallback import FallbackDiagnostics, FallbackLadder, Plan, shift_plan
 from groundstation.models.knode_layout import KnodeLayout, residual_casadi_function
 from groundstation.models.nominal import CASADI, NominalParams, quadrotor_xdot
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.state import INPUT_DIM, STATE_DIM
 
 __all__ = [
     "BACKENDS",

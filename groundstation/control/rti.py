@@ -41,7 +41,7 @@ Before any QP starts the budget is checked (our own check, between QPs), so a mu
 step never starts a QP after its deadline.
 
 Speed: the stage function ``(x_next, A, B) = F_lin(x, u, p)`` is code-generated once,
-compiled with gcc and cached on disk (``groundstation.control.codegen``), and mapped over
+compiled with gcc and cached on disk (``groundstation.codegen``), and mapped over
 the horizon; θ and σ̂ are its inputs, so online learning and L1 never recompile. For models
 with a network its Jacobians are chained through the RK4 stages by hand
 (:func:`rk4_linearization`), for the others CasADi differentiates the expanded map.
@@ -67,7 +67,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from groundstation.control.codegen import compile_functions
+from groundstation.codegen import compile_functions
 from groundstation.control.fallback import shift_rows
 from groundstation.control.mpc import BackendResult, OcpDefinition
 

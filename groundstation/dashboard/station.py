@@ -20,15 +20,19 @@ control step ever waits for the GUI. Buttons map to the station's commands:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import threading
+import time
 from collections import deque
 
 import numpy as np
 
+from groundstation.control.controllers import controller_names
 from groundstation.dashboard.frame import DashboardFrame
 from groundstation.dashboard.server import Dashboard
+from groundstation.station.core import build_station_controller
 
 __all__ = ["StationDashboard", "frame_from_step", "replay_dashboard"]
 
@@ -101,8 +105,6 @@ class StationDashboard:
         return self.dashboard.url
 
     def start(self) -> StationDashboard:
-        from groundstation.control.controllers import controller_names
-
         self.dashboard.set_controllers(controller_names())
         self.dashboard.start()
         return self
@@ -159,10 +161,6 @@ class StationDashboard:
         if name == "switch_controller":
             if self.station.phase != "hold":
                 return "switch controller: only at hover; press 'stop trajectory' first"
-            import dataclasses
-
-            from groundstation.station.core import build_station_controller
-
             cfg = dataclasses.replace(self.station.config, controller=arg)
             # A live flight: the online learner (if any) trains in its thread.
             new = build_station_controller(cfg, online_synchronous=False)
@@ -175,8 +173,6 @@ class StationDashboard:
 def replay_dashboard(log_dir, result, host: str = "127.0.0.1", port: int = 8080) -> None:
     """Serve ``result`` (a :class:`~groundstation.station.replay.ReplayResult`) with the time
     slider until Ctrl-C."""
-    import time
-
     frames = [f for f in (frame_from_step(r) for r in result.records) if f is not None]
     if not frames:
         print(f"{log_dir}: nothing to show (no step with a pose)")

@@ -10,13 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.params import VehicleParams
+from firmware_sim.airframe import VehicleParams
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario
-from firmware_sim.state import POS
 from groundstation.control.loop import Controller
 from groundstation.metrics import TrackingMetrics, tracking_metrics
 from groundstation.reference import Trajectory, flat_to_state
+from quadcommon.state import POS
 
 __all__ = [
     "DIVERGENCE_LIMIT_M",

@@ -1,7 +1,7 @@
 """The paper's physical experiments (Sec. IV-B, Figs. 6-8) in SITL lockstep.
 
 Each flight is the ground station (:mod:`groundstation.station`) against the emulator core
-in one process (:func:`groundstation.station.inproc.fly_in_process`: the same station and
+in one process (:func:`groundstation.experiments.inproc.fly_in_process`: the same station and
 vehicle code as over MAVLink and Zenoh, without the sockets, so hundreds of flights are
 deterministic and fast). A run's seed draws the mocap noise and the start position jitter
 (and the online learner's initial weights). Per flight: position RMSE and horizontal RMSE
@@ -27,7 +27,18 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
+from firmware_sim.emulator import load_emulator_config
+from firmware_sim.scenario import first_payload_time_s
+from groundstation.experiments.hil_plots import plot_hil
+from groundstation.experiments.inproc import fly_in_process
+from groundstation.experiments.results import append_rows, git_commit, read_rows
+from groundstation.metrics import recovery_time_s, tracking_metrics
+from groundstation.station.app import station_config_for
+from groundstation.station.config import load_station_config
+from groundstation.station.core import build_station_core
+from quadcommon.config import STRICT, ConfigError, find_config, load_toml
+from quadcommon.logbook.manifest import sha256_file
+from quadcommon.logbook.run import RunLog
 
 __all__ = ["HilStudyConfig", "hil_flight", "load_hil_config", "run_hil_study"]
 
@@ -136,8 +147,6 @@ def _specs(cfg: HilStudyConfig, quick: bool, model_sha256: str) -> list[HilSpec]
 
 def _key(spec: HilSpec) -> str:
     """Hash of the spec and of every config file it reads (a changed file reruns it)."""
-    from firmware_sim.emulator import load_emulator_config
-
     h = hashlib.sha256(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
     emu = load_emulator_config(spec.emulator)
     files = [
@@ -159,13 +168,6 @@ def hil_flight(spec: HilSpec, key: str, commit: str, traces_dir: str | None = No
     import time
 
     import torch
-
-    from firmware_sim.emulator import load_emulator_config
-    from groundstation.metrics import recovery_time_s, tracking_metrics
-    from groundstation.station.app import first_payload_time_s, station_config_for
-    from groundstation.station.config import load_station_config
-    from groundstation.station.core import build_station_core
-    from groundstation.station.inproc import fly_in_process
 
     torch.set_num_threads(1)
     torch.manual_seed(spec.seed)
@@ -329,10 +331,6 @@ def run_hil_study(
     """Run (or resume) the study into ``out_dir``; the run itself is also logged under
     ``log_root/<run-id>/`` (manifest with the configs and commit, one JSON record per
     finished flight on ``/study/flights``) unless ``log_root`` is None."""
-    from groundstation.experiments.results import append_rows, git_commit, read_rows
-    from groundstation.logbook.manifest import sha256_file
-    from groundstation.station.config import load_station_config
-
     cfg = load_hil_config(config)
     if runs is not None:
         if runs < 1:
@@ -349,8 +347,6 @@ def run_hil_study(
     todo = [(s, k) for s, k in zip(specs, keys, strict=True) if k not in done]
     runlog = None
     if log_root is not None:
-        from groundstation.logbook.run import RunLog
-
         runlog = RunLog(
             "study",
             root=log_root,
@@ -376,7 +372,5 @@ def run_hil_study(
     if runlog is not None:
         runlog.extra["summary"] = summary
         runlog.close()
-    from groundstation.experiments.hil_plots import plot_hil
-
     plot_hil(rows, cfg, out)
     return summary

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.scenario import first_payload_time_s
 from groundstation.experiments.plots import LABELS
 
 __all__ = ["plot_hil"]
@@ -23,8 +24,6 @@ def plot_hil(rows: list[dict], cfg, out_dir: str | Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from groundstation.station.app import first_payload_time_s
 
     out = Path(out_dir)
     written: list[Path] = []

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from firmware_sim.params import load_vehicle
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
 from groundstation.control.controllers import build_controller, load_nominal
 from groundstation.experiments.closed_loop import run_flight

@@ -8,7 +8,7 @@ import subprocess
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from firmware_sim.config import CONFIG_DIR
+from quadcommon.config import CONFIG_DIR
 
 __all__ = ["append_rows", "git_commit", "read_rows"]
 

@@ -21,9 +21,16 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.scenario import load_scenario
+from groundstation.control.controllers import build_controller, load_controller_config
 from groundstation.experiments import results
+from groundstation.experiments.closed_loop import run_flight
+from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL, load_sim_knode
+from groundstation.experiments.plots import plot_fig3
 from groundstation.experiments.results import git_commit
+from groundstation.reference import TrajectoryConfig, make_trajectory
+from quadcommon.config import STRICT, ConfigError, find_config, load_toml
 
 __all__ = [
     "CSV_COLUMNS",
@@ -128,8 +135,6 @@ def _file_digest(path: Path) -> str:
 
 def _config_files(spec: FlightSpec) -> list[Path]:
     """The config files a flight depends on (their contents enter its key)."""
-    from groundstation.control.controllers import load_controller_config
-
     ctrl_path = find_config(spec.controller, "controllers")
     ctrl = load_controller_config(ctrl_path)
     files = [
@@ -194,13 +199,6 @@ def run_flight_spec(spec: FlightSpec, key: str, commit: str) -> dict:
     import time
 
     import torch
-
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.scenario import load_scenario
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import run_flight
-    from groundstation.experiments.knode_sim import load_sim_knode
-    from groundstation.reference import TrajectoryConfig, make_trajectory
 
     torch.set_num_threads(1)  # one flight per core
     t0 = time.perf_counter()
@@ -303,8 +301,6 @@ def run_sim_study(
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the study; write flights.csv, summary.json and the plots."""
-    from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL
-
     cfg = load_study_config(config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -336,7 +332,6 @@ def run_sim_study(
     rows = [r for r in read_rows(csv_path) if r["key"] in wanted]
     summary = summarise(rows, cfg, quick=quick, knode_path=knode)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    from groundstation.experiments.plots import plot_fig3
 
     plot_fig3(rows, out)
     return summary

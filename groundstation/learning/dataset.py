@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.physics.integrators import dopri5_step
-from firmware_sim.rotation import quat_to_rotmat, vee
-from firmware_sim.state import GRAVITY_MPS2
 from groundstation.models.nominal import NominalParams, quadrotor_xdot
+from quadcommon.integrators import dopri5_step
+from quadcommon.rotation import quat_to_rotmat, vee
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = [
     "FlightData",

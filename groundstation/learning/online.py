@@ -55,11 +55,11 @@ import torch
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
 from groundstation.learning.online_casadi import AdamSettings, BlockTrainer, CasadiXdot
 from groundstation.learning.train import SOLVERS, TorchXdot, fit, step
 from groundstation.models.knode import INPUT_GROUPS, MODEL_KINDS, KnodeModel, KnodeResidual
 from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = [
     "OnlineConfig",

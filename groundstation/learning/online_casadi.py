@@ -5,7 +5,7 @@ The same maths as the torch path of :class:`~groundstation.learning.online.Onlin
 torch spends its time in Python and autograd bookkeeping (about 5 ms per epoch, 0.4 s per
 80-epoch update), while the arithmetic is about 0.3 Mflop per epoch. Here the per-transition
 loss and its gradient with respect to the new block's θ are one CasADi SX expression,
-compiled once with gcc and cached (:mod:`groundstation.control.codegen`), and evaluated for
+compiled once with gcc and cached (:mod:`groundstation.codegen`), and evaluated for
 all transitions of the window in one call.
 
 For a transition ``(x_k, u_k, Δt_k, x_{k+1})`` the model is
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from groundstation.control.codegen import compile_functions
+from groundstation.codegen import compile_functions
 from groundstation.models.knode_layout import KnodeLayout, residual_casadi_function
 
 __all__ = ["AdamSettings", "BlockTrainer", "CasadiXdot", "kutta38_step"]

@@ -46,11 +46,11 @@ from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 from torchdiffeq import odeint
 
-from firmware_sim.config import STRICT, find_config, load_toml
 from groundstation.learning.dataset import FlightData, make_windows, split_train_holdout
 from groundstation.models.knode import INPUT_GROUPS, KnodeModel, KnodeResidual, layout_for
 from groundstation.models.knode_layout import KnodeLayout
 from groundstation.models.nominal import NominalParams
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = [
     "INPUT_GROUP_NAMES",

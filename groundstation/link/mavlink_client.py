@@ -4,9 +4,9 @@ A plain UDP socket on 127.0.0.1 sending to the one vehicle address it was given;
 from any other address are counted (``foreign_source``) and dropped, and nothing is ever sent
 to a sender we did not choose (unlike pymavlink's ``udpin``, which adds every sender as a
 client). Frames are parsed one datagram at a time with pymavlink's parser; bad ones are
-counted. NED/FRD ↔ ENU/FLU happens here, at the edge, through :mod:`firmware_sim.frames`.
+counted. NED/FRD ↔ ENU/FLU happens here, at the edge, through :mod:`quadcommon.frames`.
 
-Signing (optional, ``signing``: a :class:`firmware_sim.signing.Signing`): it is attached to
+Signing (optional, ``signing``: a :class:`quadcommon.signing.Signing`): it is attached to
 the packer and the parser, so everything sent is signed and every frame received must be
 correctly signed, fresh and not replayed; refusals are counted by reason in
 ``signing.rejected`` (and in :attr:`MavlinkClient.rejected`), not as ``malformed``. As in the
@@ -29,10 +29,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from firmware_sim import frames
-from firmware_sim.signing import strip_signature
-from firmware_sim.vehicle import TYPE_MASK_ACCEL, parse_address, parse_datagram
-from groundstation.station.core import ImuSample
+from groundstation.link.samples import ImuSample
+from quadcommon import frames
+from quadcommon.mavlink_wire import TYPE_MASK_ACCEL, parse_address, parse_datagram
+from quadcommon.signing import strip_signature
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil

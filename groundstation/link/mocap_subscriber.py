@@ -24,8 +24,9 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from firmware_sim.mocap import decode_pose_stamped, mocap_key, zenoh_loopback_config
-from groundstation.station.core import PoseSample
+from groundstation.link.samples import PoseSample
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.zenoh_wire import mocap_key, zenoh_loopback_config
 
 __all__ = ["MAX_ABS_POSITION_M", "MocapSubscriber", "ReceivedPose", "validate_pose"]
 

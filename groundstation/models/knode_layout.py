@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from firmware_sim.state import INPUT_DIM, STATE_DIM
+from quadcommon.state import INPUT_DIM, STATE_DIM
 
 __all__ = ["KnodeLayout", "pack_theta", "residual_casadi_function", "unpack_theta"]
 

@@ -6,7 +6,7 @@ components and an ``ops`` backend that only knows how to pick component ``i`` an
 list back into a vector. Inertia is diagonal in the nominal model.
 
 State ``x = [p, v, q_wxyz, ω_body]`` (13), input ``u = [η, τx, τy, τz]`` (4); see
-``firmware_sim.state``.
+``quadcommon.state``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
-from firmware_sim.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
+from quadcommon.state import GRAVITY_MPS2, INPUT_DIM, STATE_DIM
 
 __all__ = [
     "CASADI",

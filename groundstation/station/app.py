@@ -173,16 +173,6 @@ def summarise(
     )
 
 
-def first_payload_time_s(scenario: str) -> float | None:
-    if not scenario:
-        return None
-    from firmware_sim.scenario import load_scenario
-
-    sc = load_scenario(scenario)
-    pieces = getattr(getattr(sc, "payload", None), "pieces", None) or ()
-    return min((p.attach_time_s for p in pieces), default=None)
-
-
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT / SIGTERM set ``stop``: the runner then lands and shuts down cleanly."""
 

@@ -9,7 +9,7 @@ from typing import Annotated
 from pydantic import Field
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = ["DEFAULT_GS_MODEL", "StationConfig", "load_station_config"]
 
@@ -82,7 +82,7 @@ class StationConfig:
     signing_key_file: str = ""
     """MAVLink 2 signing key file ("" = unsigned): the same file as the emulator's
     ``[link] signing_key_file`` (64 hex characters or a passphrase, see
-    :func:`firmware_sim.signing.load_key`; make one with ``firmware-sim keygen FILE``)."""
+    :func:`quadcommon.signing.load_key`; make one with ``firmware-sim keygen FILE``)."""
 
     def model_path(self) -> Path:
         return Path(self.knode_model) if self.knode_model else DEFAULT_GS_MODEL

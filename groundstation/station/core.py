@@ -36,8 +36,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from groundstation.control.accel_mpc import load_accel_mpc_config
+from groundstation.control.controllers import build_controller, load_controller_config
 from groundstation.control.levels import AccelReference
+from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.control.loop import Controller, ControlStep
+from groundstation.models.knode import load_model
+from groundstation.reference import load_trajectory, load_trajectory_config
 from groundstation.station.config import StationConfig
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
 from groundstation.station.mission import Mission, MissionTable
@@ -318,11 +323,6 @@ def build_station_controller(
 ) -> Controller:
     """The controller ``config`` names at the acceleration level, with the station's parts (see
     :func:`build_station_core` for the options)."""
-    from groundstation.control.accel_mpc import load_accel_mpc_config
-    from groundstation.control.controllers import build_controller, load_controller_config
-    from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S
-    from groundstation.models.knode import load_model
-
     mpc_config = load_accel_mpc_config(config.mpc)
     mpc_config = dataclasses.replace(mpc_config, control_period_s=config.period_s)
     if not deadline:
@@ -361,8 +361,6 @@ def build_station_core(
     machine's load, not of the flight, and would make runs irreproducible. Solve times are
     still measured.
     """
-    from groundstation.reference import load_trajectory, load_trajectory_config
-
     controller = build_station_controller(
         config, online_synchronous=online_synchronous, mpc_clock=mpc_clock, deadline=deadline
     )

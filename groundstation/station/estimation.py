@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.rotation import quat_to_rotmat
-from firmware_sim.state import GRAVITY_MPS2
+from quadcommon.rotation import quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = ["VelocityEstimator", "world_acceleration"]
 

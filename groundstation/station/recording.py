@@ -32,9 +32,11 @@ from typing import Any
 import numpy as np
 
 from groundstation.control.fingerprint import compute_fingerprint
-from groundstation.logbook.poses import prepare_codec
+from groundstation.link.samples import ImuSample, PoseSample
 from groundstation.station.config import StationConfig
-from groundstation.station.core import ImuSample, PoseSample, StationInputs, StepRecord
+from groundstation.station.core import StationInputs, StepRecord
+from quadcommon.logbook.run import RunLog
+from quadcommon.pose_cdr import prepare_codec
 
 __all__ = [
     "INPUTS_TOPIC",
@@ -179,7 +181,7 @@ STEP_SCHEMA = _schema(
 
 
 class StationRecorder:
-    """Writes a station run into an open :class:`~groundstation.logbook.run.RunLog`."""
+    """Writes a station run into an open :class:`~quadcommon.logbook.run.RunLog`."""
 
     def __init__(self, runlog, body: str = "cf1") -> None:
         self.log = runlog
@@ -214,8 +216,6 @@ def open_station_log(
 ):
     """Open a ``RunLog`` for a station run with everything replay needs in its manifest
     (realtime runs flush from the loop's own thread: ``background_flush=False``)."""
-    from groundstation.logbook.run import RunLog
-
     model = config.model_path()
     configs: dict[str, Any] = {"station": dataclasses.asdict(config)}
     if emulator_config is not None:

@@ -33,6 +33,7 @@ from groundstation.control.fingerprint import compute_fingerprint, fingerprint_d
 from groundstation.station.config import station_config_from_dict
 from groundstation.station.core import StationCore, StationInputs, StepRecord, build_station_core
 from groundstation.station.recording import INPUTS_TOPIC, MODEL_FILE, STEP_TOPIC, inputs_from_json
+from quadcommon.logbook.run import open_run
 
 __all__ = [
     "FLOAT32_FLOOR_MPS2",
@@ -153,8 +154,6 @@ class ReplayResult:
 
 def load_replay(run_dir: str | Path):
     """(station config, core, [(inputs, recorded step dict)], reader) of a run directory."""
-    from groundstation.logbook.run import open_run
-
     reader = open_run(run_dir)
     extra = reader.manifest.get("extra") or {}
     if "station_config" not in extra:

@@ -24,7 +24,7 @@ touchdown (lockstep: keep the clock moving with setpoints, which LAND ignores).
 
 Signing: with ``StationConfig.signing_key_file`` set (or a ``signing`` passed in), the link
 signs everything it sends and accepts only correctly signed, fresh frames
-(:mod:`firmware_sim.signing`); the tlog (``on_packet``) gets the frames unsigned.
+(:mod:`quadcommon.signing`); the tlog (``on_packet``) gets the frames unsigned.
 """
 
 from __future__ import annotations
@@ -38,10 +38,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.clock import IdleGc
 from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.link.mocap_subscriber import MocapSubscriber
-from groundstation.station.core import ImuSample, StationCore, StationInputs, StepRecord
+from groundstation.link.samples import ImuSample
+from groundstation.station.core import StationCore, StationInputs, StepRecord
+from quadcommon.idle_gc import IdleGc
+from quadcommon.signing import Signing, load_key
 
 __all__ = ["LinkError", "StepTiming", "WireFlight", "fly_over_wire"]
 
@@ -117,7 +119,7 @@ def fly_over_wire(
 ) -> WireFlight:
     """Fly ``station``'s mission against a running emulator (module docstring).
 
-    ``signing``: a :class:`firmware_sim.signing.Signing` to use; None builds one from
+    ``signing``: a :class:`quadcommon.signing.Signing` to use; None builds one from
     ``station.config.signing_key_file`` ("" = unsigned). ``keep_records=False``: the
     records, inputs and timings go only to ``on_step``, so a long flight's memory stays
     flat (a step's record, inputs and timing take about 5 KiB, the MPC plan included:
@@ -128,8 +130,6 @@ def fly_over_wire(
     stop = stop or threading.Event()
     flight = WireFlight()
     if signing is None and cfg.signing_key_file:
-        from firmware_sim.signing import Signing, load_key
-
         signing = Signing(load_key(cfg.signing_key_file))  # SigningError names the file
     mocap = MocapSubscriber(cfg.zenoh, cfg.mocap_body)
     link = MavlinkClient(

@@ -8,7 +8,7 @@ MAVLink 1 or 2 packet, signature included if the packet is signed. ``mavlogdump.
 Signing keys never reach the file: ``SETUP_SIGNING`` (the one message that carries the secret
 key) is refused and counted. The writer would keep a signed packet's signature (a 48-bit
 hash that does not reveal the key), but both ends of this project's link strip signatures
-before logging (``firmware_sim.signing.strip_signature``), so that a log cannot be used to
+before logging (``quadcommon.signing.strip_signature``), so that a log cannot be used to
 guess a passphrase offline.
 
 Crash safety: :class:`TlogWriter` hands its buffer to the OS (``flush``) on the first write
@@ -20,7 +20,7 @@ Integrity: the format has no checksum of its own; each packet carries its MAVLin
 (which catches every single-bit error in the bytes it covers). :func:`read_tlog` decodes each
 packet with pymavlink's parser and stops at the first record that is truncated, fails its CRC,
 has an id outside the dialect (its CRC cannot be checked), or has a timestamp past 2100, with
-a :class:`~groundstation.logbook.errors.CorruptLogWarning` naming the file and offset. A
+a :class:`~quadcommon.logbook.errors.CorruptLogWarning` naming the file and offset. A
 flipped bit in a timestamp that stays plausible cannot be detected in this format: the MCAP
 log, whose chunks carry CRC-32s, is the checked record.
 """
@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import BinaryIO
 
-from groundstation.logbook.errors import Reporter, warning_reporter
+from quadcommon.logbook.errors import Reporter, warning_reporter
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil is imported (MAVLink 2 framing)
 from pymavlink import mavutil
@@ -50,7 +50,7 @@ mavlink = mavutil.mavlink
 if mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     raise ImportError(
         "pymavlink.mavutil was imported before MAVLINK20=1 was set, so it cannot parse "
-        "MAVLink 2; import groundstation.logbook (or set MAVLINK20=1) before pymavlink"
+        "MAVLink 2; import quadcommon.logbook (or set MAVLINK20=1) before pymavlink"
     )
 
 #: Message id of SETUP_SIGNING, whose payload is the 32-byte secret key.

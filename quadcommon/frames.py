@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from firmware_sim.rotation import quat_multiply
+from quadcommon.rotation import quat_multiply
 
 __all__ = [
     "ENU_TO_NED",

@@ -35,7 +35,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from groundstation.logbook.jsoncodec import decode_record, to_json
+from quadcommon.logbook.jsoncodec import decode_record, to_json
 
 __all__ = [
     "MAIN_PACKAGES",

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
+import socket
 import sys
 import threading
 import time
@@ -12,9 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_sim.config import ConfigError
+from firmware_sim.emulator import load_emulator_config
+from firmware_sim.scenario import first_payload_time_s
+from groundstation.dashboard.station import StationDashboard, replay_dashboard
+from groundstation.experiments.hil import run_hil_study
+from groundstation.models.knode import save_model
 from groundstation.station.app import (
-    first_payload_time_s,
     free_port,
     install_stop_handlers,
     start_emulator,
@@ -25,6 +30,12 @@ from groundstation.station.app import (
 )
 from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
+from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
+from groundstation.station.replay import ReplayError, replay_run
+from groundstation.station.runner import fly_over_wire
+from groundstation.station.training import flight_data_from_steps, train_gs_knode
+from quadcommon.config import ConfigError
+from quadcommon.logbook.run import open_run
 
 __all__ = ["cmd_demo", "cmd_fly", "cmd_replay", "cmd_study_hil", "cmd_train_log"]
 
@@ -100,13 +111,8 @@ class BlipResumer:
 
 
 def _dashboard(args, station):
-    """The live dashboard, or None (``--headless``, or viser missing: said once)."""
+    """The live dashboard, or None with ``--headless``."""
     if getattr(args, "headless", True):
-        return None
-    try:
-        from groundstation.dashboard.station import StationDashboard
-    except ImportError as exc:
-        print(f"groundstation: dashboard unavailable ({exc}); flying headless", file=sys.stderr)
         return None
     dash = StationDashboard(station, host=args.host, port=args.port)
     dash.start()
@@ -123,12 +129,7 @@ def _operator(args, station, dash):
 
 def _fly_wire(args, cfg, *, lockstep: bool, emulator_cfg=None, scenario: str = ""):
     """Fly ``cfg`` against a running emulator with logging (and the dashboard)."""
-    import logging
-
     logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(name)s: %(message)s")
-    from groundstation.station.recording import StationRecorder, open_station_log
-    from groundstation.station.runner import fly_over_wire
-
     online_sync = lockstep
     station = build_station_core(cfg, online_synchronous=online_sync, deadline=not lockstep)
     runlog = open_station_log(
@@ -191,10 +192,8 @@ def cmd_fly(args) -> int:
 
 def cmd_demo(args) -> int:
     """The paper's experiment in SITL: emulator + station + dashboard, one command."""
-    from firmware_sim.emulator import load_emulator_config
-
     scenario = "" if args.scenario in ("", "none") else args.scenario
-    zport, mport = free_port(), free_port(__import__("socket").SOCK_DGRAM)
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
     cfg = station_config_for(
         load_station_config("default"),
         controller=args.controller,
@@ -233,11 +232,6 @@ def cmd_demo(args) -> int:
 
 def cmd_train_log(args) -> int:
     """Train the ground station's KNODE from a recorded station run."""
-    from groundstation.logbook.run import open_run
-    from groundstation.models.knode import save_model
-    from groundstation.station.recording import STEP_TOPIC
-    from groundstation.station.training import flight_data_from_steps, train_gs_knode
-
     reader = open_run(args.log)
     steps = [r.data for r in reader.records.get(STEP_TOPIC, [])]
     extra = reader.manifest.get("extra") or {}
@@ -276,8 +270,6 @@ def _track_start(extra: dict) -> float:
 
 
 def cmd_replay(args) -> int:
-    from groundstation.station.replay import ReplayError, replay_run
-
     try:
         result = replay_run(args.log, check=args.check, standard=args.standard)
     except ReplayError as exc:
@@ -286,8 +278,6 @@ def cmd_replay(args) -> int:
     for p in result.problems:
         print(f"warning: {p}", file=sys.stderr)
     if args.dashboard:
-        from groundstation.dashboard.station import replay_dashboard
-
         replay_dashboard(args.log, result, host=args.host, port=args.port)
     if args.check:
         print(result.standard_text())
@@ -309,8 +299,6 @@ def cmd_replay(args) -> int:
 
 
 def cmd_study_hil(args) -> int:
-    from groundstation.experiments.hil import run_hil_study
-
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
     t0 = time.perf_counter()

@@ -3,7 +3,7 @@
 One log per controller, plus a payload attach and a mocap-loss failsafe, each a short
 lockstep flight (in process, so it is deterministic and needs no sockets). Regenerate with::
 
-    make replay-logs        # = python -m groundstation.station.testlogs tests/data/replay
+    make replay-logs        # = python -m groundstation.experiments.testlogs tests/data/replay
 
 A change that alters control behaviour then shows up as a replay divergence in
 ``tests/test_replay.py``; accepting it means regenerating the logs and committing them.
@@ -18,9 +18,9 @@ import sys
 from pathlib import Path
 
 from firmware_sim.emulator import load_emulator_config
+from groundstation.experiments.inproc import fly_in_process
 from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
-from groundstation.station.inproc import fly_in_process
 from groundstation.station.recording import StationRecorder, open_station_log
 
 __all__ = ["VARIANTS", "make_replay_logs"]
@@ -56,7 +56,7 @@ def record_flight(out_root: Path, name: str, controller: str, scenario: str, out
         lockstep=True,
         online_synchronous=True,
         emulator_config=emu,
-        command_line=["python", "-m", "groundstation.station.testlogs"],
+        command_line=["python", "-m", "groundstation.experiments.testlogs"],
         extra={"scenario": scenario, "mocap_outage_s": outage, "in_process": True},
         run_id=name,
     )

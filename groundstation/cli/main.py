@@ -7,12 +7,31 @@ Subcommands (kept stable for scripts): ``demo``, ``fly``, ``replay``, ``compare`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-from firmware_sim.config import ConfigError
+import numpy as np
+
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.scenario import load_scenario
+from groundstation.cli import station_commands
+from groundstation.cli.station_commands import cmd_train_log
+from groundstation.control.controllers import (
+    build_controller,
+    controller_names,
+    load_controller_config,
+)
+from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
+from groundstation.experiments.closed_loop import run_flight
+from groundstation.experiments.estimation_study import run_estimation_study
+from groundstation.experiments.knode_sim import load_sim_knode, train_sim_knode
+from groundstation.experiments.study import run_sim_study
+from groundstation.models.knode import hover_thrust_N
+from groundstation.reference import load_trajectory
+from quadcommon.config import ConfigError
 
 
 def _positive_float(text: str) -> float:
@@ -175,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_bench_station(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from bench.station import run
 
     print(
@@ -205,31 +224,21 @@ def _station_io_args(p: argparse.ArgumentParser) -> None:
 
 
 def _station(name: str):
-    """A subcommand implemented in groundstation.station.commands (imported when run)."""
+    """A subcommand implemented in :mod:`groundstation.cli.station_commands`."""
 
     def run(args: argparse.Namespace) -> int:
-        from groundstation.station import commands
-
-        return getattr(commands, name)(args)
+        return getattr(station_commands, name)(args)
 
     return run
 
 
 def _load_knode(path: str | None):
-    from groundstation.experiments.knode_sim import load_sim_knode
-
     return load_sim_knode(path)
 
 
 def _fly(
     controller: str, scenario: str, trajectory: str, duration: float, knode, vehicle="crazyflie_sim"
 ):
-    from firmware_sim.params import load_vehicle
-    from firmware_sim.scenario import load_scenario
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, run_flight
-    from groundstation.reference import load_trajectory
-
     ctrl = build_controller(controller, knode, mpc_budget_s=LOCKSTEP_BUDGET_S)
     try:
         return run_flight(
@@ -244,10 +253,6 @@ def _fly(
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from groundstation.control.controllers import controller_names, load_controller_config
-
     knode = _load_knode(args.knode)
     print(
         f"L1-KNODE-MPC closed-loop example: {args.trajectory}, scenario {args.scenario}, "
@@ -271,10 +276,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_sim(args: argparse.Namespace) -> int:
     knode = _load_knode(args.knode)
     r = _fly(args.controller, args.scenario, args.trajectory, args.duration, knode, args.vehicle)
-    import dataclasses
-
-    import numpy as np
-
     report = {
         "controller": args.controller,
         "scenario": args.scenario,
@@ -293,12 +294,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.log:
-        from groundstation.station.commands import cmd_train_log
-
         return cmd_train_log(args)
-    from groundstation.experiments.knode_sim import train_sim_knode
-    from groundstation.models.knode import hover_thrust_N
-
     model, report = train_sim_knode(args.out)
     print(report.table())
     eta = hover_thrust_N(model, (0.0, 0.0, 1.0))
@@ -308,8 +304,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_study_estimation(args: argparse.Namespace) -> int:
-    from groundstation.experiments.estimation import run_estimation_study
-
     summary = run_estimation_study(args.out, _load_knode(args.knode), duration_s=args.duration)
     for name, case in summary["cases"].items():
         for est in case["estimators"].values():
@@ -323,8 +317,6 @@ def _cmd_study_estimation(args: argparse.Namespace) -> int:
 
 
 def _cmd_study_sim(args: argparse.Namespace) -> int:
-    from groundstation.experiments.study import run_sim_study
-
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
     t0 = time.perf_counter()
@@ -343,7 +335,7 @@ def _cmd_study_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_plant(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from bench.plant import run
 
     result = run(args.json)
@@ -352,7 +344,7 @@ def _cmd_bench_plant(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_solver(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     from bench.solver import MODELS, mpc_for, run
 
     def choice(flag: str, text: str, allowed) -> tuple[str, ...]:

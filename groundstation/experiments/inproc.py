@@ -16,20 +16,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.commander import FlightMode, OffboardSetpoint
 from firmware_sim.emulator import EmulatorConfig, EmulatorCore
 from firmware_sim.firmware.params import load_firmware
 from firmware_sim.mocap import MocapModel
-from firmware_sim.params import load_vehicle
 from firmware_sim.scenario import load_scenario
-from firmware_sim.state import OMEGA, hover_state
-from firmware_sim.vehicle import FlightMode, OffboardSetpoint
-from groundstation.station.core import (
-    ImuSample,
-    PoseSample,
-    StationCore,
-    StationInputs,
-    StepRecord,
-)
+from groundstation.link.samples import ImuSample, PoseSample
+from groundstation.station.core import StationCore, StationInputs, StepRecord
+from quadcommon.state import OMEGA, hover_state
 
 __all__ = ["SitlFlight", "fly_in_process", "make_emulator_core"]
 

@@ -24,13 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_sim.params import load_vehicle
-from firmware_sim.rotation import quat_to_rotmat
+from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
 from groundstation.control.controllers import build_controller, load_controller_config, load_nominal
-from groundstation.experiments.closed_loop import LOCKSTEP_BUDGET_S, FlightResult, run_flight
+from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
+from groundstation.experiments.closed_loop import FlightResult, run_flight
 from groundstation.models.knode import KnodeModel
 from groundstation.reference import load_trajectory
+from quadcommon.rotation import quat_to_rotmat
 
 __all__ = ["ESTIMATORS", "EstimationCase", "estimation_cases", "run_estimation_study"]
 

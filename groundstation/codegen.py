@@ -13,7 +13,9 @@ generated code depends on:
   generations, so the model name alone would let a ``-march=native`` library built for one
   load on another).
 
-Cache directory: ``$L1KNODE_CACHE_DIR`` if set, else ``<repo>/.cache/codegen`` (git-ignored).
+Cache directory: ``$L1KNODE_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/l1-knode-mpc/codegen``
+(``~/.cache/l1-knode-mpc/codegen`` when ``XDG_CACHE_HOME`` is unset), so an installed wheel
+never writes into its own package.
 Compiler flags: ``$L1KNODE_CODEGEN_FLAGS`` (split like a shell line, e.g. ``"-O1"``), if set
 and not empty, replaces the flags every config asks for; the replay tests use it to imitate
 another machine (docs/logs-and-replay.md).
@@ -60,7 +62,6 @@ __all__ = [
 
 CACHE_ENV_VAR = "L1KNODE_CACHE_DIR"
 FLAGS_ENV_VAR = "L1KNODE_CODEGEN_FLAGS"
-_REPO_ROOT = Path(__file__).resolve().parents[2]
 _DEFAULT_FLAGS = ("-O1",)
 
 
@@ -93,9 +94,14 @@ _warned_no_compiler = False
 
 
 def cache_dir() -> Path:
-    """Where compiled libraries live: ``$L1KNODE_CACHE_DIR`` or ``<repo>/.cache/codegen``."""
+    """Where compiled libraries live: ``$L1KNODE_CACHE_DIR``, else the user's cache directory
+    (``$XDG_CACHE_HOME`` or ``~/.cache``) under ``l1-knode-mpc/codegen``."""
     env = os.environ.get(CACHE_ENV_VAR)
-    return Path(env) if env else _REPO_ROOT / ".cache" / "codegen"
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "l1-knode-mpc" / "codegen"
 
 
 def find_compiler() -> str | None:

@@ -4,7 +4,7 @@ Layout of ``<root>/<run-id>/`` (run id ``YYYYmmdd-HHMMSS-<kind>-<6 hex>``, UTC):
 
     manifest.json   configs, model hashes, git commit, versions, times (see .manifest)
     run.tlog        every MAVLink packet sent and received (see .tlog)
-    run.mcap        mocap poses (CDR PoseStamped) and JSON channels (see .mcaplog)
+    run.mcap        mocap poses (CDR PoseStamped) and JSON channels (see .mcap_writer)
     run.0001.mcap   ... its next segments, with ``mcap_segment_s`` (each a finished MCAP)
 
 Crash safety: both logs are flushed to the OS on the first write at least
@@ -30,16 +30,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from groundstation.logbook.errors import warning_reporter
-from groundstation.logbook.manifest import base_manifest, read_manifest, time_entry, write_manifest
-from groundstation.logbook.mcaplog import (
-    McapLogWriter,
-    Record,
-    read_mcap,
-    segment_path,
-    segment_paths,
-)
-from groundstation.logbook.tlog import TlogWriter, read_tlog
+from quadcommon.logbook.errors import warning_reporter
+from quadcommon.logbook.manifest import base_manifest, read_manifest, time_entry, write_manifest
+from quadcommon.logbook.mcap_reader import Record, read_mcap
+from quadcommon.logbook.mcap_writer import McapLogWriter, segment_path, segment_paths
+from quadcommon.logbook.tlog import TlogWriter, read_tlog
 
 __all__ = ["KINDS", "RunLog", "RunReader", "make_run_id", "open_run"]
 
@@ -108,7 +103,7 @@ class RunLog:
         self.fsync = fsync
         self.compression = compression
         self.mcap_segment_s = mcap_segment_s
-        """Start a new MCAP file this often, s (None: one file); see ``.mcaplog``."""
+        """Start a new MCAP file this often, s (None: one file); see ``.mcap_writer``."""
         self.manifest: dict[str, Any] | None = None
         self.dir: Path | None = None
         self._tlog: TlogWriter | None = None
@@ -298,7 +293,7 @@ class RunLog:
 class RunReader:
     """A run directory read back: its manifest and every valid record, per topic.
 
-    ``records[topic]`` lists :class:`~groundstation.logbook.mcaplog.Record` s in log order
+    ``records[topic]`` lists :class:`~quadcommon.logbook.mcap_reader.Record` s in log order
     (``.log_time_ns``, ``.data``: a dict for JSON channels, a ``PoseStamped`` for poses).
     ``problems`` lists what was damaged (each also warned as ``CorruptLogWarning``).
     """

@@ -2,7 +2,7 @@
 
 Write a run::
 
-    from groundstation.logbook import RunLog, json_schema_for
+    from quadcommon.logbook import RunLog, json_schema_for
 
     with RunLog("station", configs={"station": Path("configs/station/default.toml")},
                 models={"knode": "groundstation/data/knode4_gs.json"}) as log:
@@ -13,25 +13,27 @@ Write a run::
 
 Read it back::
 
-    from groundstation.logbook import open_run
+    from quadcommon.logbook import open_run
 
     run = open_run("logs/20261214-093000-station-1a2b3c")
     run.manifest["git"]["commit"], run.topics, run["/control/step"][0].data
     run.tlog()                                           # [(t_unix_s, pymavlink msg)]
 
-Files: ``run.tlog`` (:mod:`.tlog`), ``run.mcap`` (:mod:`.mcaplog`, with :mod:`.poses` and
-:mod:`.jsoncodec`), ``manifest.json`` (:mod:`.manifest`); the directory: :mod:`.run`.
+Files: ``run.tlog`` (:mod:`.tlog`), ``run.mcap`` (:mod:`.mcap_writer` and
+:mod:`.mcap_reader`, with :mod:`quadcommon.pose_cdr` and :mod:`.jsoncodec`),
+``manifest.json`` (:mod:`.manifest`); the directory: :mod:`.run`.
 Readers never raise on a damaged file: they return what precedes the damage and warn
 :class:`CorruptLogWarning` with the file and offset.
 """
 
-from groundstation.logbook.errors import CorruptLogWarning
-from groundstation.logbook.jsoncodec import decode_record, encode_record, json_schema_for
-from groundstation.logbook.manifest import read_manifest, write_manifest
-from groundstation.logbook.mcaplog import McapLogWriter, Record, iter_mcap, read_mcap, recover_mcap
-from groundstation.logbook.poses import PoseStamped, decode_pose, encode_pose
-from groundstation.logbook.run import KINDS, RunLog, RunReader, make_run_id, open_run
-from groundstation.logbook.tlog import TlogWriter, read_tlog
+from quadcommon.logbook.errors import CorruptLogWarning
+from quadcommon.logbook.jsoncodec import decode_record, encode_record, json_schema_for
+from quadcommon.logbook.manifest import read_manifest, write_manifest
+from quadcommon.logbook.mcap_reader import Record, iter_mcap, read_mcap, recover_mcap
+from quadcommon.logbook.mcap_writer import McapLogWriter
+from quadcommon.logbook.run import KINDS, RunLog, RunReader, make_run_id, open_run
+from quadcommon.logbook.tlog import TlogWriter, read_tlog
+from quadcommon.pose_cdr import PoseStamped, decode_pose, encode_pose
 
 __all__ = [
     "KINDS",

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT, ConfigError, find_config, load_toml
+from quadcommon.config import STRICT, ConfigError, find_config, load_toml
 
 Positive = Annotated[float, Field(gt=0)]
 Vec3 = tuple[float, float, float]

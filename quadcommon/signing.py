@@ -68,7 +68,7 @@ __all__ = [
     "write_key_file",
 ]
 
-log = logging.getLogger("firmware_sim.signing")
+log = logging.getLogger("quadcommon.signing")
 
 #: Length of a MAVLink 2 secret key, bytes.
 KEY_BYTES = 32

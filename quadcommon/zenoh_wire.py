@@ -1,0 +1,52 @@
+"""The mocap stream's Zenoh side, shared by its publisher (the emulator) and its subscriber
+(the station).
+
+Key ``mocap/<body>/pose`` (what zenoh-bridge-ros2dds maps the ROS topic ``/mocap/<body>/pose``
+to). Zenoh runs as a loopback-only peer by default: multicast and gossip scouting off, one
+explicit ``listen`` (or ``connect``) endpoint on 127.0.0.1. The payload codec is
+:mod:`quadcommon.pose_cdr`.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+import zenoh
+
+__all__ = ["mocap_key", "zenoh_loopback_config"]
+
+
+def mocap_key(body: str) -> str:
+    """Zenoh key expression of a body's pose stream."""
+    return f"mocap/{body}/pose"
+
+
+def zenoh_loopback_config(
+    endpoint: str, role: Literal["listen", "connect"] = "listen", config_file: str = ""
+):
+    """A ``zenoh.Config`` for a peer with scouting off and one explicit endpoint.
+
+    Nothing else is listened on or connected to, so with a 127.0.0.1 endpoint (the default)
+    the session is loopback-only; another address must be asked for explicitly. With
+    ``config_file`` (JSON5), that file is the base: its TLS, authentication and access
+    control settings apply, while mode, endpoints and scouting are set as above.
+    """
+    conf = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": [endpoint] if role == "listen" else []},
+        "connect": {"endpoints": [endpoint] if role == "connect" else []},
+    }
+    if not config_file:
+        return zenoh.Config.from_json5(json.dumps(conf))
+    try:
+        base = zenoh.Config.from_file(config_file)
+    except Exception as exc:  # zenoh raises its own ZError with the parser's message
+        raise ValueError(f"{config_file}: not a usable Zenoh config ({exc})") from None
+    base.insert_json5("mode", json.dumps(conf["mode"]))
+    base.insert_json5("scouting/multicast/enabled", "false")
+    base.insert_json5("scouting/gossip/enabled", "false")
+    base.insert_json5("listen/endpoints", json.dumps(conf["listen"]["endpoints"]))
+    base.insert_json5("connect/endpoints", json.dumps(conf["connect"]["endpoints"]))
+    return base
