@@ -57,10 +57,10 @@ def run(
         stop_process,
         wait_for_port_owner,
     )
-    from groundstation.station.config import load_station_config
     from groundstation.station.core import build_station_core
     from groundstation.station.recording import StationRecorder, open_station_log
     from groundstation.station.runner import fly_over_wire
+    from groundstation.station.station_config import load_station_config
 
     zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
     cfg = station_config_for(

@@ -22,8 +22,8 @@ import numpy as np
 def run(sim_s: float = 30.0, sleep_ms: float = 0.0, controller: str = "l1_knode_mpc_int") -> dict:
     from firmware_sim.emulator import load_emulator_config
     from groundstation.experiments.inproc import fly_in_process
-    from groundstation.station.config import load_station_config
     from groundstation.station.core import build_station_core
+    from groundstation.station.station_config import load_station_config
 
     cfg = dataclasses.replace(load_station_config("default"), controller=controller)
     emu = dataclasses.replace(load_emulator_config("default"), scenario="payload_2g")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+from importlib.resources import files
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -22,8 +23,9 @@ T = TypeVar("T")
 #: pydantic settings shared by every schema: reject unknown keys, NaN/inf and type coercion.
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True, frozen=True)
 
-#: The repository's ``configs/`` folder (the project is installed in editable mode).
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+#: The shipped configs: the repository's ``configs/``, installed as the package
+#: ``quadcommon.configs`` (docs/architecture.md), so a wheel finds them as an editable install does.
+CONFIG_DIR = Path(str(files("quadcommon.configs")))
 
 
 class ConfigError(ValueError):
@@ -57,7 +59,8 @@ def parse_config(data: dict[str, Any], schema: type[T], source: str) -> T:
 
 
 def find_config(name_or_path: str | Path, kind: str) -> Path:
-    """Resolve a config given as a path or as a bare name under ``configs/<kind>/``."""
+    """Resolve a config given as a path (which always wins) or as the bare name of a shipped
+    config, ``<CONFIG_DIR>/<kind>/<name>.toml``."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():

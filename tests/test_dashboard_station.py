@@ -12,8 +12,8 @@ from firmware_sim.emulator import load_emulator_config
 from groundstation.dashboard.station import StationDashboard, frame_from_step
 from groundstation.experiments.inproc import fly_in_process
 from groundstation.link.samples import PoseSample
-from groundstation.station.config import load_station_config
 from groundstation.station.core import StationInputs, build_station_core
+from groundstation.station.station_config import load_station_config
 
 
 def _station(controller="l1_mpc"):

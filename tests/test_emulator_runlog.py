@@ -7,9 +7,9 @@ import socket
 import numpy as np
 
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
 from quadcommon.logbook.run import open_run
 
 

@@ -23,8 +23,8 @@ from groundstation.control.mpc import MpcSolution
 from groundstation.experiments.knode_sim import load_sim_knode
 from groundstation.models.knode import load_model
 from groundstation.reference import flat_to_state, load_trajectory
-from groundstation.station.config import DEFAULT_GS_MODEL, load_station_config
 from groundstation.station.core import build_station_controller
+from groundstation.station.station_config import DEFAULT_GS_MODEL, load_station_config
 from quadcommon.config import ConfigError
 
 T = 0.01

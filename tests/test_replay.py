@@ -24,7 +24,6 @@ from groundstation.experiments.inproc import fly_in_process
 from groundstation.experiments.testlogs import VARIANTS
 from groundstation.models.knode import load_model, save_model
 from groundstation.models.knode_layout import pack_theta, unpack_theta
-from groundstation.station.config import dataclass_from_dict, station_config_from_dict
 from groundstation.station.core import build_station_core
 from groundstation.station.recording import STEP_TOPIC
 from groundstation.station.replay import (
@@ -32,6 +31,7 @@ from groundstation.station.replay import (
     replay_run,
     setpoint_tolerance,
 )
+from groundstation.station.station_config import dataclass_from_dict, station_config_from_dict
 from quadcommon.logbook.run import open_run
 
 DATA = Path(__file__).parent / "data" / "replay"
@@ -205,7 +205,7 @@ _WRITER = textwrap.dedent(
     """
     import dataclasses, sys
     from firmware_sim.emulator import load_emulator_config
-    from groundstation.station.config import load_station_config
+    from groundstation.station.station_config import load_station_config
     from groundstation.station.core import build_station_core
     from groundstation.experiments.inproc import fly_in_process
     from groundstation.station.recording import StationRecorder, open_station_log

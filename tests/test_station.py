@@ -16,10 +16,10 @@ from groundstation.experiments.inproc import fly_in_process
 from groundstation.link.samples import PoseSample
 from groundstation.metrics import recovery_time_s
 from groundstation.reference import load_trajectory
-from groundstation.station.config import load_station_config
 from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
 from groundstation.station.mission import Mission
+from groundstation.station.station_config import load_station_config
 from groundstation.station.watchdog import MocapWatchdog
 
 G = 9.81

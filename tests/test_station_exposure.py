@@ -32,10 +32,10 @@ from pymavlink import mavutil
 from groundstation.dashboard.station import StationDashboard
 from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.recording import StationRecorder, open_station_log
 from groundstation.station.runner import LinkError, fly_over_wire
+from groundstation.station.station_config import load_station_config
 from quadcommon.logbook.run import open_run
 from quadcommon.signing import SignatureReject, Signing, load_key, strip_signature, write_key_file
 

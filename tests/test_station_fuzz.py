@@ -47,9 +47,9 @@ from groundstation.link.mocap_subscriber import (
 )
 from groundstation.link.samples import PoseSample
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
 
 ml = mavutil.mavlink
 VEHICLE_IDS = (1, 1)  # the client's target (system, component)

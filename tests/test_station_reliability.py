@@ -45,9 +45,9 @@ from groundstation.link.mavlink_client import MavlinkClient
 from groundstation.link.mocap_subscriber import MocapSubscriber
 from groundstation.link.samples import ImuSample, PoseSample
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import StationInputs, build_station_core
 from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
 
 ml = mavutil.mavlink
 Q_LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
@@ -287,7 +287,7 @@ _STATION_PROCESS = textwrap.dedent(
     """
     import dataclasses, sys
     from groundstation.station.app import station_config_for
-    from groundstation.station.config import load_station_config
+    from groundstation.station.station_config import load_station_config
     from groundstation.station.core import build_station_core
     from groundstation.station.runner import fly_over_wire
 

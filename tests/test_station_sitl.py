@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from groundstation.station.app import free_port, start_emulator, station_config_for, stop_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.runner import LinkError, fly_over_wire
+from groundstation.station.station_config import load_station_config
 
 
 def _station(controller: str, duration_s: float, zport: int, mport: int, **mission):

@@ -144,13 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     simst.add_argument("--knode", default=None, help="KNODE model (default: the shipped one)")
     simst.set_defaults(func=_cmd_study_sim)
 
-    hil = study_sub.add_parser("hil", help="the physical experiments in SITL (Figs. 6-8)")
-    hil.add_argument("--config", default="hil", help="study config (configs/study)")
-    hil.add_argument("--out", required=True)
-    hil.add_argument("--runs", type=int, default=None, help="seeded runs per method (default 10)")
-    hil.add_argument("--jobs", type=int, default=None, help="parallel flights (default: cores)")
-    hil.add_argument("--quick", action="store_true", help="one short run per method (CI)")
-    hil.set_defaults(func=_station("cmd_study_hil"))
+    for name, text in (
+        ("sitl", "the physical experiments in SITL (Figs. 6-8)"),
+        ("hil", "deprecated name of 'study sitl'"),
+    ):
+        sitl = study_sub.add_parser(name, help=text)
+        sitl.add_argument("--config", default="sitl", help="study config (configs/study)")
+        sitl.add_argument("--out", required=True)
+        sitl.add_argument(
+            "--runs", type=int, default=None, help="seeded runs per method (default 10)"
+        )
+        sitl.add_argument(
+            "--jobs", type=int, default=None, help="parallel flights (default: cores)"
+        )
+        sitl.add_argument("--quick", action="store_true", help="one short run per method (CI)")
+        sitl.set_defaults(func=_station("cmd_study_sitl"), deprecated=name == "hil")
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

@@ -1,5 +1,5 @@
-"""The station's subcommands: ``demo``, ``fly``, ``train --log``, ``replay``, ``study hil``,
-``bench station``. Parsing is in :mod:`groundstation.cli`; the loops in :mod:`.runner`."""
+"""The station's subcommands: ``demo``, ``fly``, ``train --log``, ``replay``, ``study sitl``,
+``bench station``. Parsing is in :mod:`.main`; the loops in :mod:`groundstation.station.runner`."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import numpy as np
 from firmware_sim.emulator import load_emulator_config
 from firmware_sim.scenario import first_payload_time_s
 from groundstation.dashboard.station import StationDashboard, replay_dashboard
-from groundstation.experiments.hil import run_hil_study
+from groundstation.experiments.sitl_study import run_sitl_study
 from groundstation.models.knode import save_model
 from groundstation.station.app import (
     free_port,
@@ -28,16 +28,16 @@ from groundstation.station.app import (
     summarise,
     wait_for_port_owner,
 )
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
 from groundstation.station.training import flight_data_from_steps, train_gs_knode
 from quadcommon.config import ConfigError
 from quadcommon.logbook.run import open_run
 
-__all__ = ["cmd_demo", "cmd_fly", "cmd_replay", "cmd_study_hil", "cmd_train_log"]
+__all__ = ["cmd_demo", "cmd_fly", "cmd_replay", "cmd_study_sitl", "cmd_train_log"]
 
 
 class _Fanout:
@@ -298,11 +298,17 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def cmd_study_hil(args) -> int:
+def cmd_study_sitl(args) -> int:
+    if getattr(args, "deprecated", False):
+        print(
+            "groundstation: 'study hil' is deprecated and will be removed; use 'study sitl' "
+            "(the same study: the physical experiments in software-in-the-loop)",
+            file=sys.stderr,
+        )
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
     t0 = time.perf_counter()
-    summary = run_hil_study(
+    summary = run_sitl_study(
         args.out, config=args.config, runs=args.runs, quick=args.quick, jobs=args.jobs
     )
     for exp, body in summary["experiments"].items():

@@ -6,7 +6,7 @@ k is applied at ``t = kT``, the emulator runs ``[kT, (k+1)T)``, and the station'
 sees the pose stamped ``(k+1)T`` (through the emulator's mocap model: noise, latency and
 dropouts as configured) and the accelerometer at that instant. Setpoints are rounded to
 float32, as MAVLink carries them, so a flight here and over the wire see the same numbers.
-Used by the HIL study (many seeded flights) and by tests; ``groundstation fly`` flies the
+Used by the SITL study (many seeded flights) and by tests; ``groundstation fly`` flies the
 same station over MAVLink and Zenoh.
 """
 

@@ -9,6 +9,7 @@ flights need no training first; ``groundstation train --sim`` regenerates it.
 
 from __future__ import annotations
 
+from importlib.resources import files
 from pathlib import Path
 
 from firmware_sim.airframe import load_vehicle
@@ -24,7 +25,7 @@ from groundstation.reference import load_trajectory
 
 __all__ = ["SHIPPED_SIM_MODEL", "collect_sim_training_data", "load_sim_knode", "train_sim_knode"]
 
-SHIPPED_SIM_MODEL = Path(__file__).resolve().parent.parent / "data" / "knode32_sim.json"
+SHIPPED_SIM_MODEL = Path(str(files("groundstation") / "data" / "knode32_sim.json"))
 SIM_LAYOUT = KnodeLayout(hidden=32)
 
 #: Data collection of the paper's simulation study.

@@ -8,8 +8,6 @@ import subprocess
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from quadcommon.config import CONFIG_DIR
-
 __all__ = ["append_rows", "git_commit", "read_rows"]
 
 
@@ -18,7 +16,7 @@ def git_commit() -> str:
     try:
         out = subprocess.run(
             ["git", "rev-parse", "--short=12", "HEAD"],
-            cwd=CONFIG_DIR.parent,
+            cwd=Path(__file__).resolve().parents[2],  # the checkout, if this is one
             capture_output=True,
             text=True,
             timeout=5,

@@ -19,9 +19,9 @@ from pathlib import Path
 
 from firmware_sim.emulator import load_emulator_config
 from groundstation.experiments.inproc import fly_in_process
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
 from groundstation.station.recording import StationRecorder, open_station_log
+from groundstation.station.station_config import load_station_config
 
 __all__ = ["VARIANTS", "make_replay_logs"]
 

@@ -43,9 +43,9 @@ from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.control.loop import Controller, ControlStep
 from groundstation.models.knode import load_model
 from groundstation.reference import load_trajectory, load_trajectory_config
-from groundstation.station.config import StationConfig
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
 from groundstation.station.mission import Mission, MissionTable
+from groundstation.station.station_config import StationConfig
 from groundstation.station.watchdog import MocapWatchdog
 
 __all__ = [

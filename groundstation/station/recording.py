@@ -33,8 +33,8 @@ import numpy as np
 
 from groundstation.control.fingerprint import compute_fingerprint
 from groundstation.link.samples import ImuSample, PoseSample
-from groundstation.station.config import StationConfig
 from groundstation.station.core import StationInputs, StepRecord
+from groundstation.station.station_config import StationConfig
 from quadcommon.logbook.run import RunLog
 from quadcommon.pose_cdr import prepare_codec
 

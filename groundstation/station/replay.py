@@ -30,9 +30,9 @@ import numpy as np
 
 from groundstation.control.controllers import load_controller_config
 from groundstation.control.fingerprint import compute_fingerprint, fingerprint_differences
-from groundstation.station.config import station_config_from_dict
 from groundstation.station.core import StationCore, StationInputs, StepRecord, build_station_core
 from groundstation.station.recording import INPUTS_TOPIC, MODEL_FILE, STEP_TOPIC, inputs_from_json
+from groundstation.station.station_config import station_config_from_dict
 from quadcommon.logbook.run import open_run
 
 __all__ = [

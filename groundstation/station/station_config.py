@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from importlib.resources import files
 from pathlib import Path
 from typing import Annotated
 
@@ -13,7 +14,7 @@ from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = ["DEFAULT_GS_MODEL", "StationConfig", "load_station_config"]
 
-DEFAULT_GS_MODEL = Path(__file__).resolve().parents[1] / "data" / "knode4_gs.json"
+DEFAULT_GS_MODEL = Path(str(files("groundstation") / "data" / "knode4_gs.json"))
 """The shipped 9 -> 6 KNODE model (4 tanh units); README says how it is regenerated."""
 
 PositiveFloat = Annotated[float, Field(gt=0)]

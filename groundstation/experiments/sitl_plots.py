@@ -9,14 +9,14 @@ import numpy as np
 from firmware_sim.scenario import first_payload_time_s
 from groundstation.experiments.plots import LABELS
 
-__all__ = ["plot_hil"]
+__all__ = ["plot_sitl"]
 
 
 def _controllers(rows: list[dict], order) -> list[str]:
     return [c for c in order if any(r["controller"] == c for r in rows)]
 
 
-def plot_hil(rows: list[dict], cfg, out_dir: str | Path) -> list[Path]:
+def plot_sitl(rows: list[dict], cfg, out_dir: str | Path) -> list[Path]:
     """``fig6_height.png`` (height error around the first payload, the median-RMSE run of each
     method), ``fig7_rmse_box.png`` (RMSE box plots, payload experiment), ``fig8_periodic.png``
     (horizontal RMSE box plots, periodic payloads)."""

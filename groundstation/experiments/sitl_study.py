@@ -29,20 +29,20 @@ from pydantic.dataclasses import dataclass as config_dataclass
 
 from firmware_sim.emulator import load_emulator_config
 from firmware_sim.scenario import first_payload_time_s
-from groundstation.experiments.hil_plots import plot_hil
 from groundstation.experiments.inproc import fly_in_process
 from groundstation.experiments.results import append_rows, git_commit, read_rows
+from groundstation.experiments.sitl_plots import plot_sitl
 from groundstation.metrics import recovery_time_s, tracking_metrics
 from groundstation.station.app import station_config_for
-from groundstation.station.config import load_station_config
 from groundstation.station.core import build_station_core
+from groundstation.station.station_config import load_station_config
 from quadcommon.config import STRICT, ConfigError, find_config, load_toml
 from quadcommon.logbook.manifest import sha256_file
 from quadcommon.logbook.run import RunLog
 
-__all__ = ["HilStudyConfig", "hil_flight", "load_hil_config", "run_hil_study"]
+__all__ = ["SitlStudyConfig", "load_sitl_config", "run_sitl_study", "sitl_flight"]
 
-HIL_COLUMNS = [
+SITL_COLUMNS = [
     "key",
     "experiment",
     "controller",
@@ -63,7 +63,7 @@ HIL_COLUMNS = [
 
 
 @config_dataclass(config=STRICT)
-class HilExperiment:
+class SitlExperiment:
     name: str
     scenario: str
     trajectory: str
@@ -71,14 +71,14 @@ class HilExperiment:
 
 
 @config_dataclass(config=STRICT)
-class HilQuick:
+class SitlQuick:
     runs: Annotated[int, Field(ge=1)]
     experiments: tuple[str, ...]
     duration_s: Annotated[float, Field(gt=0)]
 
 
 @config_dataclass(config=STRICT)
-class HilStudyConfig:
+class SitlStudyConfig:
     name: str
     runs: Annotated[int, Field(ge=1)]
     controllers: tuple[str, ...]
@@ -88,12 +88,12 @@ class HilStudyConfig:
     position_noise_std_m: Annotated[float, Field(ge=0)]
     attitude_noise_std_rad: Annotated[float, Field(ge=0)]
     start_jitter_m: Annotated[float, Field(ge=0)]
-    experiments: tuple[HilExperiment, ...]
-    quick: HilQuick
+    experiments: tuple[SitlExperiment, ...]
+    quick: SitlQuick
 
 
-def load_hil_config(name_or_path: str | Path = "hil") -> HilStudyConfig:
-    cfg = load_toml(find_config(name_or_path, "study"), HilStudyConfig)
+def load_sitl_config(name_or_path: str | Path = "sitl") -> SitlStudyConfig:
+    cfg = load_toml(find_config(name_or_path, "study"), SitlStudyConfig)
     names = {e.name for e in cfg.experiments}
     unknown = [n for n in cfg.quick.experiments if n not in names]
     if unknown:
@@ -102,7 +102,7 @@ def load_hil_config(name_or_path: str | Path = "hil") -> HilStudyConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class HilSpec:
+class SitlSpec:
     experiment: str
     scenario: str
     trajectory: str
@@ -118,7 +118,7 @@ class HilSpec:
     model_sha256: str
 
 
-def _specs(cfg: HilStudyConfig, quick: bool, model_sha256: str) -> list[HilSpec]:
+def _specs(cfg: SitlStudyConfig, quick: bool, model_sha256: str) -> list[SitlSpec]:
     runs = cfg.quick.runs if quick else cfg.runs
     exps = [e for e in cfg.experiments if not quick or e.name in cfg.quick.experiments]
     out = []
@@ -126,7 +126,7 @@ def _specs(cfg: HilStudyConfig, quick: bool, model_sha256: str) -> list[HilSpec]
         for c in cfg.controllers:
             for seed in range(runs):
                 out.append(
-                    HilSpec(
+                    SitlSpec(
                         e.name,
                         e.scenario,
                         e.trajectory,
@@ -145,7 +145,7 @@ def _specs(cfg: HilStudyConfig, quick: bool, model_sha256: str) -> list[HilSpec]
     return out
 
 
-def _key(spec: HilSpec) -> str:
+def _key(spec: SitlSpec) -> str:
     """Hash of the spec and of every config file it reads (a changed file reruns it)."""
     h = hashlib.sha256(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
     emu = load_emulator_config(spec.emulator)
@@ -163,7 +163,7 @@ def _key(spec: HilSpec) -> str:
     return h.hexdigest()[:16]
 
 
-def hil_flight(spec: HilSpec, key: str, commit: str, traces_dir: str | None = None) -> dict:
+def sitl_flight(spec: SitlSpec, key: str, commit: str, traces_dir: str | None = None) -> dict:
     """Fly one spec; its CSV row. Top level, so a process pool can call it."""
     import time
 
@@ -250,11 +250,11 @@ def _pool(specs, keys, commit, traces, jobs):
 
     if jobs <= 1:
         for s, k in zip(specs, keys, strict=True):
-            yield hil_flight(s, k, commit, traces)
+            yield sitl_flight(s, k, commit, traces)
         return
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         futs = [
-            pool.submit(hil_flight, s, k, commit, traces) for s, k in zip(specs, keys, strict=True)
+            pool.submit(sitl_flight, s, k, commit, traces) for s, k in zip(specs, keys, strict=True)
         ]
         for f in as_completed(futs):
             yield f.result()
@@ -272,7 +272,7 @@ def _float(row: dict, col: str) -> float:
     return float(row[col])
 
 
-def summarise_hil(rows: list[dict], cfg: HilStudyConfig, quick: bool) -> dict:
+def summarise_sitl(rows: list[dict], cfg: SitlStudyConfig, quick: bool) -> dict:
     """Medians, interquartile ranges, recovery times and the paper's comparisons."""
     out: dict = {"study": cfg.name, "quick": quick, "experiments": {}}
     for exp in {r["experiment"] for r in rows}:
@@ -318,10 +318,10 @@ def summarise_hil(rows: list[dict], cfg: HilStudyConfig, quick: bool) -> dict:
     return out
 
 
-def run_hil_study(
+def run_sitl_study(
     out_dir: str | Path,
     *,
-    config: str | Path = "hil",
+    config: str | Path = "sitl",
     runs: int | None = None,
     quick: bool = False,
     jobs: int | None = None,
@@ -331,7 +331,7 @@ def run_hil_study(
     """Run (or resume) the study into ``out_dir``; the run itself is also logged under
     ``log_root/<run-id>/`` (manifest with the configs and commit, one JSON record per
     finished flight on ``/study/flights``) unless ``log_root`` is None."""
-    cfg = load_hil_config(config)
+    cfg = load_sitl_config(config)
     if runs is not None:
         if runs < 1:
             raise ConfigError(f"--runs must be at least 1, got {runs}")
@@ -343,7 +343,7 @@ def run_hil_study(
     specs = _specs(cfg, quick, sha256_file(model))
     keys = [_key(s) for s in specs]
     csv_path = out / "flights.csv"
-    done = {r["key"] for r in read_rows(csv_path, HIL_COLUMNS)}
+    done = {r["key"] for r in read_rows(csv_path, SITL_COLUMNS)}
     todo = [(s, k) for s, k in zip(specs, keys, strict=True) if k not in done]
     runlog = None
     if log_root is not None:
@@ -352,9 +352,9 @@ def run_hil_study(
             root=log_root,
             configs={"study": find_config(config, "study")},
             models={"knode": model},
-            extra={"study": "hil", "out_dir": str(out), "quick": quick, "flights": len(specs)},
+            extra={"study": "sitl", "out_dir": str(out), "quick": quick, "flights": len(specs)},
         ).open()
-        runlog.add_json_channel("/study/flights", {"title": "HIL flight row", "type": "object"})
+        runlog.add_json_channel("/study/flights", {"title": "SITL flight row", "type": "object"})
     if todo:
         commit = git_commit()
         results = _pool([s for s, _ in todo], [k for _, k in todo], commit, str(traces),
@@ -362,15 +362,15 @@ def run_hil_study(
         if runlog is not None:
             results = _logged(results, runlog)
         append_rows(
-            csv_path, results, HIL_COLUMNS, total=len(todo), skipped=len(specs) - len(todo),
+            csv_path, results, SITL_COLUMNS, total=len(todo), skipped=len(specs) - len(todo),
             progress=progress,
         )  # fmt: skip
     wanted = set(keys)
-    rows = [r for r in read_rows(csv_path, HIL_COLUMNS) if r["key"] in wanted]
-    summary = summarise_hil(rows, cfg, quick)
+    rows = [r for r in read_rows(csv_path, SITL_COLUMNS) if r["key"] in wanted]
+    summary = summarise_sitl(rows, cfg, quick)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if runlog is not None:
         runlog.extra["summary"] = summary
         runlog.close()
-    plot_hil(rows, cfg, out)
+    plot_sitl(rows, cfg, out)
     return summary
