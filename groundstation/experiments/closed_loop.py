@@ -20,15 +20,9 @@ from quadcommon.state import POS
 
 __all__ = [
     "DIVERGENCE_LIMIT_M",
-    "LOCKSTEP_BUDGET_S",
     "FlightResult",
     "run_flight",
 ]
-
-LOCKSTEP_BUDGET_S = 10.0
-"""MPC budget per step for in-process flights, s: simulated time does not pass while the
-controller computes (lockstep), so the realtime budget would only make results depend on the
-machine's load. Pass it as ``build_controller(..., mpc_budget_s=LOCKSTEP_BUDGET_S)``."""
 
 #: A flight whose position error exceeds this is stopped and marked diverged.
 DIVERGENCE_LIMIT_M = 10.0

@@ -41,6 +41,7 @@ from groundstation.control.controllers import build_controller, load_controller_
 from groundstation.control.levels import AccelReference
 from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.control.loop import Controller, ControlStep
+from groundstation.link.samples import ImuSample, PoseSample
 from groundstation.models.knode import load_model
 from groundstation.reference import load_trajectory, load_trajectory_config
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
@@ -49,8 +50,6 @@ from groundstation.station.station_config import StationConfig
 from groundstation.station.watchdog import MocapWatchdog
 
 __all__ = [
-    "ImuSample",
-    "PoseSample",
     "StationCore",
     "StationInputs",
     "StepRecord",
@@ -60,26 +59,6 @@ __all__ = [
 
 PHASES = ("track", "hold", "land", "done")
 COMMANDS = ("resume", "hold", "land")
-
-
-@dataclass(frozen=True)
-class PoseSample:
-    """A validated mocap pose (world ENU, body → world quaternion)."""
-
-    stamp_s: float
-    """The sample's own time stamp (mocap clock = simulation clock in SITL), s."""
-    p_m: np.ndarray
-    q_wxyz: np.ndarray
-
-
-@dataclass(frozen=True)
-class ImuSample:
-    """A HIGHRES_IMU reading converted to FLU."""
-
-    stamp_s: float
-    """Station-clock time it arrived, s."""
-    specific_force_body_mps2: np.ndarray
-    gyro_body_radps: np.ndarray
 
 
 @dataclass(frozen=True)
