@@ -89,7 +89,8 @@ def main() -> int:
     ap.add_argument("--json", help="write the rows here")
     args = ap.parse_args()
 
-    from groundstation.control.mpc import IpoptBackend, load_mpc_config
+    from groundstation.control.ipopt_backend import IpoptBackend
+    from groundstation.control.mpc import load_mpc_config
     from groundstation.control.rti import RtiBackend
 
     ctrl, problems = capture(args.duration, args.every, args.knode)

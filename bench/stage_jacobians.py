@@ -9,7 +9,7 @@ with the given gcc flags in a fresh temporary cache (so the compile time is meas
 times 300 calls of the mapped function over N = 20 stages. ``--method``: ``ad`` (CasADi's
 AD of the expanded RK4 map), ``chain`` (the chain rule through the RK4 stages,
 ``groundstation.control.rti.rk4_linearization``), or ``auto``, what the RTI picks
-(``CHAIN_RULE_MIN_INSTRUCTIONS``).
+(``groundstation.control.rti.linearization.CHAIN_RULE_MIN_INSTRUCTIONS``).
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ def main() -> int:
     args = ap.parse_args()
 
     from groundstation import codegen
-    from groundstation.control import rti
     from groundstation.control.controllers import load_nominal
     from groundstation.control.mpc import build_full_state_ocp, load_mpc_config
+    from groundstation.control.rti import RtiBackend, linearization
     from groundstation.models.knode_layout import KnodeLayout
 
     os.environ[codegen.CACHE_ENV_VAR] = tempfile.mkdtemp(prefix="stage_jac_")
@@ -49,13 +49,13 @@ def main() -> int:
         if args.method == "ad":
             ocp = replace(ocp, xdot=None)  # RtiBackend then differentiates ocp.dynamics
         elif args.method == "chain":
-            rti.CHAIN_RULE_MIN_INSTRUCTIONS = 0
+            linearization.CHAIN_RULE_MIN_INSTRUCTIONS = 0
         method = args.method
         if method == "auto":
-            big = ocp.dynamics.n_instructions() >= rti.CHAIN_RULE_MIN_INSTRUCTIONS
+            big = ocp.dynamics.n_instructions() >= linearization.CHAIN_RULE_MIN_INSTRUCTIONS
             method = "chain" if big else "ad"
         t0 = time.perf_counter()
-        qp = rti.RtiBackend(ocp, config).qp
+        qp = RtiBackend(ocp, config).qp
         build_s = time.perf_counter() - t0
         qp.X_lin[:] = [0, 0, 1, 0.5, -0.3, 0.1, 0.99, 0.1, -0.05, 0.02, 0.5, -0.4, 0.1]
         qp.U_lin[:] = [0.3, 1e-4, -1e-4, 1e-5]

@@ -250,10 +250,10 @@ def test_chain_rule_rk4_linearization_matches_ad_of_the_expanded_rk4(substeps):
     """rk4_linearization chains the continuous Jacobian through the RK4 stages by hand; the
     result must equal CasADi's AD of the expanded discrete map, for the full-state KNODE
     model (with σ̂) and for the ground station's acceleration model."""
-    from groundstation.control.rti import _ad_linearization, rk4_linearization
+    from groundstation.control.rti import ad_linearization, rk4_linearization
 
     for ocp, x, u, p in _chain_rule_cases(substeps, np.random.default_rng(3)):
-        want = [np.array(v) for v in _ad_linearization(ocp)(x, u, p)]
+        want = [np.array(v) for v in ad_linearization(ocp)(x, u, p)]
         got = [np.array(v) for v in rk4_linearization(ocp)(x, u, p)]
         assert got[1].shape == (ocp.nx, ocp.nx) and got[2].shape == (ocp.nx, ocp.nu)
         for g, w in zip(got, want, strict=True):
@@ -474,7 +474,7 @@ def test_partial_hessian_shifts_the_kept_blocks_and_refreshes_stages_in_turn():
     """The kept Hessian is last step's, shifted as the warm start was (here by one stage, the
     last held); the refreshed stages take turns over the horizon; every block is the
     projection onto the PSD matrices of a block the full sweep computes."""
-    from groundstation.control.rti import _project_psd
+    from groundstation.control.rti import project_psd
 
     mpc = _cheap_sqp()
     qp = mpc._core.backend.qp
@@ -490,7 +490,7 @@ def test_partial_hessian_shifts_the_kept_blocks_and_refreshes_stages_in_turn():
         qp._lag()  # the full sweep at the current linearization point
         blocks = qp.L.reshape(n, nw, nw).copy()
         qp.L[:] = kept
-        _project_psd(blocks)
+        project_psd(blocks)
         return blocks
 
     qp.iterate(X, U, x0, x_ref.T, u_ref.T, params, first=True, shift_stages=None)

@@ -35,13 +35,9 @@ import numpy as np
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
-from groundstation.control.mpc import (
-    MpcCore,
-    MpcSolution,
-    OcpDefinition,
-    _DiagnosticsMixin,
-    rk4_discretize,
-)
+from groundstation.control.mpc_core import MpcCore, MpcDiagnosticsMixin, MpcSolution
+from groundstation.control.ocp import OcpDefinition, rk4_discretize
+from groundstation.control.solver_settings import SolverSettings
 from groundstation.models.knode_layout import KnodeLayout, residual_casadi_function
 from quadcommon.config import STRICT, find_config, load_toml
 from quadcommon.state import GRAVITY_MPS2
@@ -55,20 +51,30 @@ NX, NU = 6, 3
 
 
 @dataclass(config=STRICT)
-class AccelMpcConfig:
-    """Acceleration MPC settings (``configs/mpc/accel_*.toml``). Weights are diagonals."""
+class AccelMpcConfig(SolverSettings):
+    """Acceleration MPC settings (``configs/mpc/accel_*.toml``): the problem's fields below
+    and the solver's (:class:`~groundstation.control.solver_settings.SolverSettings`, three
+    of whose defaults differ here). Weights are diagonals."""
 
+    backend: Literal["ipopt", "rti"] = "rti"
+    """Solver back-end, as in :class:`SolverSettings` (default here: ``rti``)."""
+    budget_s: PositiveFloat = 0.01
+    """Wall-clock budget per step, s, as in :class:`SolverSettings` (default here: 0.01 s)."""
+    qp_backup_solver: Literal["hpipm", "osqp", "qrqp", "none"] = "none"
+    """QP solver retried when ``qp_solver`` fails, as in :class:`SolverSettings` (default
+    here: ``none``, no retry)."""
     horizon_steps: PositiveInt = 20
+    """N, intervals in the horizon."""
     dt_s: PositiveFloat = 0.05
+    """Interval length, s."""
     rk4_substeps: PositiveInt = 1
     """RK4 steps per interval; the model is a double integrator plus a small residual."""
-    backend: Literal["ipopt", "rti"] = "rti"
     q_diag: tuple[NonNegFloat, ...] = (20.0, 20.0, 30.0, 2.0, 2.0, 2.0)
     """Stage weight on [p − p_ref (1/m²), v − v_ref ((s/m)²)] (6)."""
     r_diag: tuple[PositiveFloat, ...] = (0.1, 0.1, 0.1)
     """Stage weight on a − a_ref, (s²/m)² (3)."""
     p_diag: tuple[NonNegFloat, ...] = (40.0, 40.0, 60.0, 4.0, 4.0, 4.0)
-    """Terminal weight on x_N − x_ref,N (6)."""
+    """Terminal weight on x_N − x_ref,N (6), units as ``q_diag``."""
     accel_max_mps2: PositiveFloat = 5.0
     """Largest ‖a‖, m/s²."""
     tilt_max_rad: Annotated[float, Field(gt=0, le=math.pi / 4)] = math.pi / 4
@@ -76,37 +82,23 @@ class AccelMpcConfig:
     cone_faces: Annotated[int, Field(ge=4, le=32)] = 8
     """Planes of the polyhedral tilt cone (inscribed, so conservative by cos(π/M))."""
     gravity_mps2: PositiveFloat = GRAVITY_MPS2
-    rti_iterations: PositiveInt = 1
-    rti_step_damping: Annotated[float, Field(gt=0, le=1)] = 1.0
-    rti_step_tol: NonNegFloat = 0.0
-    rti_condensing: Literal["auto", "numpy", "compiled"] = "auto"
-    """Condensing of the daqp path: compiled C (faster for the 6-state model) or numpy
-    (faster for the 13-state one); ``auto`` picks by state size, as measured."""
-    rti_unconstrained_first: bool = True
-    """daqp path: try the QP's unconstrained optimum (compiled Riccati recursion) first and
-    call daqp only when it violates a constraint (see ``MpcConfig``)."""
-    qp_solver: Literal["hpipm", "osqp", "qrqp", "daqp"] = "daqp"
-    budget_s: PositiveFloat = 0.01
-    """Wall-clock budget per step, s."""
+    """Gravitational acceleration, m/s², of the tilt cone's thrust direction a + g e3."""
     control_period_s: PositiveFloat | None = None
     """Time between solve calls, s, used to shift the warm start (None: dt_s)."""
-    codegen: bool = True
-    codegen_flags: tuple[str, ...] = ("-O1",)
-    ipopt_max_iter: PositiveInt = 200
-    ipopt_tol: PositiveFloat = 1e-8
-    ipopt_hessian: Literal["exact", "limited-memory"] = "exact"
-    ipopt_print_level: Annotated[int, Field(ge=0, le=12)] = 0
 
     @model_validator(mode="after")
     def _check(self) -> AccelMpcConfig:
-        for key, n in (("q_diag", NX), ("r_diag", NU), ("p_diag", NX)):
-            got = len(getattr(self, key))
+        sizes = (("q_diag", self.q_diag, NX), ("r_diag", self.r_diag, NU))
+        for key, values, n in (*sizes, ("p_diag", self.p_diag, NX)):
+            got = len(values)
             if got != n:
                 raise ValueError(f"{key} needs {n} numbers, got {got}")
+        self.check_horizon(self.horizon_steps)
         return self
 
     @property
     def period_s(self) -> float:
+        """Time between solve calls, s: ``control_period_s``, else ``dt_s``."""
         return self.control_period_s if self.control_period_s is not None else self.dt_s
 
 
@@ -167,7 +159,7 @@ def build_accel_ocp(config: AccelMpcConfig, layout: KnodeLayout | None = None) -
     )
 
 
-class AccelMpc(_DiagnosticsMixin):
+class AccelMpc(MpcDiagnosticsMixin):
     """Translational MPC on [p, v] with the acceleration setpoint as input (module docstring)."""
 
     def __init__(
@@ -182,7 +174,7 @@ class AccelMpc(_DiagnosticsMixin):
         self.layout = layout
         self.with_l1 = with_l1
         self.ocp = build_accel_ocp(config, layout)
-        self._core = MpcCore(self.ocp, config, np.zeros(NU), clock=clock)
+        self._core = MpcCore(self.ocp, config, np.zeros(NU), config.period_s, clock=clock)
 
     def solve(
         self,
