@@ -23,13 +23,13 @@ from groundstation.reference import (
     Lemniscate,
     Trajectory,
     TrajectoryConfig,
-    _rotmat_to_quat_batch,
     flat_to_state,
     flat_to_state_batch,
     load_trajectory,
     load_trajectory_config,
     make_trajectory,
     reference_horizon,
+    rotmat_to_quat_batch,
     sample_flat,
     smootherstep7,
 )
@@ -336,7 +336,7 @@ def test_quaternion_batch_matches_the_foundation_helper():
     # near-180° rotations about each axis exercise every Shepperd branch
     quats += [quat_from_axis_angle(ax, np.pi - 1e-3) for ax in np.eye(3)]
     R = np.array([quat_to_rotmat(q) for q in quats])
-    batch = _rotmat_to_quat_batch(R)
+    batch = rotmat_to_quat_batch(R)
     single = np.array([rotmat_to_quat(Rk) for Rk in R])
     np.testing.assert_allclose(batch, single, atol=1e-14)
     np.testing.assert_allclose(np.array([quat_to_rotmat(q) for q in batch]), R, atol=1e-14)
