@@ -110,6 +110,6 @@ def test_no_private_name_is_imported_across_modules_in_control():
             ):
                 where = f"{path.relative_to(CONTROL_DIR)}:{node.lineno}"
                 offenders += [f"{where} {a.name}" for a in node.names if a.name.startswith("_")]
-                if id(node) not in top and path.name != "controllers.py":
+                if id(node) not in top:
                     offenders.append(f"{where} function-level import of {node.module}")
     assert offenders == []
