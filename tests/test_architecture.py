@@ -17,17 +17,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("groundstation", "firmware_sim", "quadcommon")
 
-# Work in flight elsewhere, each named so that it cannot grow unnoticed: the split of the RTI
-# solver (mpc <-> rti, the diagnostics mixin) and the benches moving into the package.
+# Work in flight elsewhere, each named so that it cannot grow unnoticed: the benches moving
+# into the package.
 PENDING_FUNCTION_IMPORTS = {
-    ("groundstation/control/mpc.py", "groundstation.control.rti"),
     ("groundstation/cli/main.py", "bench.station"),
     ("groundstation/cli/main.py", "bench.plant"),
     ("groundstation/cli/main.py", "bench.solver"),
 }
-PENDING_PRIVATE_IMPORTS = {
-    ("groundstation/control/accel_mpc.py", "groundstation.control.mpc._DiagnosticsMixin"),
-}
+PENDING_PRIVATE_IMPORTS: set[tuple[str, str]] = set()
 LINT_IMPORTS = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
 
 

@@ -11,13 +11,11 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from groundstation.control import mpc
 from groundstation.control.accel_mpc import AccelMpcConfig, load_accel_mpc_config
 from groundstation.control.mpc import MpcConfig, load_mpc_config
 from groundstation.control.solver_settings import SolverSettings
 from quadcommon.config import CONFIG_DIR, ConfigError
 
-CONTROL_DIR = Path(mpc.__file__).parent
 MPC_CONFIGS = sorted((CONFIG_DIR / "mpc").glob("*.toml"))
 
 
@@ -95,21 +93,3 @@ def test_every_setting_is_documented(cls):
     names = {f.name for f in dataclasses.fields(cls)}
     own = set(inspect.get_annotations(cls))
     assert own <= names
-
-
-def test_no_private_name_is_imported_across_modules_in_control():
-    """Within ``groundstation.control`` modules import each other's public names only, and
-    only at module level (a function-level import would hide a cycle)."""
-    offenders = []
-    for path in sorted(CONTROL_DIR.rglob("*.py")):
-        tree = ast.parse(path.read_text())
-        top = set(map(id, tree.body))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
-                ("groundstation", "firmware_sim", "quadcommon")
-            ):
-                where = f"{path.relative_to(CONTROL_DIR)}:{node.lineno}"
-                offenders += [f"{where} {a.name}" for a in node.names if a.name.startswith("_")]
-                if id(node) not in top:
-                    offenders.append(f"{where} function-level import of {node.module}")
-    assert offenders == []
