@@ -1,4 +1,4 @@
-"""Limits on the acceleration setpoint: magnitude and tilt (notes/reliability.md §4).
+"""Limits on the acceleration setpoint: magnitude and tilt (docs/station.md).
 
 The vehicle's thrust direction for a kinematic acceleration setpoint ``a`` (gravity
 excluded) is ``a + g e3``; its tilt from vertical is ``atan(‖a_xy‖ / (a_z + g))``.

@@ -25,11 +25,8 @@ __all__ = [
 
 #: Models whose one-interval map has at least this many CasADi instructions get their stage
 #: Jacobians by the chain rule through RK4 (:func:`rk4_linearization`), smaller ones by AD of
-#: the expanded map. ``python bench/stage_jacobians.py`` (20 stages, -O3 -march=native unless
-#: noted): nominal (417 instructions) AD 0.007 ms against 0.063 ms by the chain rule, whose
-#: dense 13 × 13 products do not exploit the sparse nominal Jacobian; KNODE-32 (9544) chain
-#: rule 0.37 ms (7 s to compile) against AD's 0.40 ms (72 s); 56 units (16144) 0.66 ms (17 s)
-#: against AD's 1.54 ms at -O1 (AD at -O3 took 198 s to compile).
+#: the expanded map: the chain rule's dense products lose to AD on the sparse nominal
+#: Jacobian and win from the full-state KNODE of 16 units on (timings: docs/performance.md).
 CHAIN_RULE_MIN_INSTRUCTIONS = 5000
 
 
@@ -59,8 +56,8 @@ def rk4_linearization(ocp: OcpDefinition, with_nodes: bool = False) -> ca.Functi
     but the network appears once in the code instead of four times inside one expanded
     Jacobian, and f_x is formed before it is chained (13 × 13 products instead of pushing
     17 directions through the hidden layer). Pays for large networks only; see
-    :data:`CHAIN_RULE_MIN_INSTRUCTIONS`. Measured on the 56-unit online model, 20 stages:
-    1.5 → 0.93 ms at the same flags (-O1 + SLP), and -O3 compiles in 17 s instead of 198 s.
+    :data:`CHAIN_RULE_MIN_INSTRUCTIONS`; it also compiles at -O3 in seconds where AD of the
+    expanded map takes minutes (docs/performance.md).
 
     ``with_nodes``: a fourth output ``nodes``, what the backward sweep of the Lagrangian
     Hessian (:func:`lagrangian_backward`) needs from this forward pass, so that an SQP step

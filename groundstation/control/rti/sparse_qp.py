@@ -1,8 +1,8 @@
 """The sparse multiple-shooting QP of one RTI iteration, for hpipm, osqp and qrqp.
 
 Assembled by one CasADi MX function; hpipm gets the OCP stage structure (``N``, ``nx``,
-``nu``, ``ng``). CasADi's hpipm pays a large per-iteration overhead here (about 0.1 ms),
-hence not the default QP solver.
+``nu``, ``ng``). Slower per step than the condensed path here (docs/performance.md), hence
+not the default QP solver; hpipm is the full-state configs' backup when daqp fails.
 """
 
 from __future__ import annotations
