@@ -19,7 +19,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -n 2 --dist loadfile -q
+	$(PY) -m pytest -n 2 --dist loadfile -q --durations=15
 
 # The layer contracts (pyproject.toml [tool.importlinter]) and the import rules
 # import-linter cannot state; see docs/architecture.md.

@@ -14,7 +14,7 @@ through the motor lag and saturation (``MotorBank``) and the mixer, and the resu
 wrench over the step is held like ``u`` in :meth:`Plant.step`.
 
 The derivative is plain-float arithmetic (``RigidBody.xdot``, ``components``) because on
-13-19 numbers that is several times faster than NumPy; see ``bench/plant.py``.
+13-19 numbers that is several times faster than NumPy; see ``groundstation/bench/plant.py``.
 """
 
 from __future__ import annotations

@@ -253,6 +253,7 @@ def test_port_zero_reports_the_bound_port_on_loopback(dashboard):
         assert reply.status == 200 and b"<html" in reply.read(2000).lower()
 
 
+@pytest.mark.realtime
 def test_push_from_a_1khz_thread_never_blocks_and_history_stays_bounded():
     capacity, inbox = 300, 64
     dash = Dashboard(port=0, history_frames=capacity, inbox_frames=inbox).start()

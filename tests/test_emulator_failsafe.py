@@ -148,6 +148,7 @@ def _wait_for(cond, timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.realtime
 def test_killed_ground_station_failsafe_then_reengage_over_mavlink():
     cfg = EmulatorConfig(
         commander=CommanderParams(land_after_s=0.5, reengage_stream_s=1.0),

@@ -18,6 +18,7 @@ import struct
 import time
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -280,6 +281,7 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.realtime
 def test_fuzz_over_udp_while_a_real_flight_goes_on():
     """Garbage from the GCS's own address and from a stranger, at ~2 kHz, mid-hover."""
     hold_z_m = 0.5

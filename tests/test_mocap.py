@@ -124,6 +124,7 @@ def test_model_latency_jitter_keeps_order_bounds_and_the_seed_s_noise():
     assert np.all(np.diff([s.stamp_s for _, s in rel]) > 0)
 
 
+@pytest.mark.realtime
 def test_realtime_mocap_rate_is_100hz_over_10s():
     """The issue's realtime test: 100 Hz ± 2 % over 10 s, received over Zenoh."""
     import zenoh

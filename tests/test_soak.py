@@ -6,9 +6,10 @@ import json
 
 import pytest
 
-from bench import soak
+from groundstation.bench import soak
 
 
+@pytest.mark.realtime
 def test_short_soak_logs_every_step_and_attributes_every_miss(tmp_path):
     out = tmp_path / "soak.json"
     r = soak.run(4.0, dropout_probability=0.05, jitter_s=0.004, json_path=out)

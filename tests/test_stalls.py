@@ -1,4 +1,4 @@
-"""The stall probe and the attribution of deadline misses (bench.stalls)."""
+"""The stall probe and the attribution of deadline misses (groundstation.bench.stalls)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,14 @@ import time
 
 import pytest
 
-from bench.stalls import Miss, StallProbes, attribute_misses, intersect, merge, overlap_s
+from groundstation.bench.stalls import (
+    Miss,
+    StallProbes,
+    attribute_misses,
+    intersect,
+    merge,
+    overlap_s,
+)
 
 T = 0.01
 
@@ -55,6 +62,7 @@ def test_attribution_by_the_time_the_machine_stood_still():
     assert attribute_misses([Miss(100.0, 0.02, 0.0)], [], T)[0]["cause"] == "unexplained"
 
 
+@pytest.mark.realtime
 def test_probe_sees_its_own_process_stopped(tmp_path):
     """SIGSTOP stands in for the hypervisor taking the CPU: the probe, once continued, records
     a window as long as the stop, on the shared monotonic clock."""
@@ -84,7 +92,7 @@ def test_stop_before_start_is_an_error(tmp_path):
 
 
 def test_baseline_runs_a_probe_per_cpu_and_refuses_bad_arguments(tmp_path, capsys):
-    from bench import stalls
+    from groundstation.bench import stalls
 
     out = tmp_path / "b.json"
     r = stalls.baseline(1.0, out)

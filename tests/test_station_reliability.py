@@ -163,6 +163,7 @@ def _in_trajectory(station):
 # ------------------------------------------------------------------------------ mocap loss
 
 
+@pytest.mark.realtime
 def test_frozen_mocap_holds_within_50_ms_and_resumes_only_on_command(tmp_path):
     zport, mport = _ports()
     proc = start_emulator(mport, zport, log_path=tmp_path / "emu.log")
@@ -235,6 +236,7 @@ def test_frozen_mocap_holds_within_50_ms_and_resumes_only_on_command(tmp_path):
     assert "land" not in {r.phase for r in recs}
 
 
+@pytest.mark.realtime
 def test_killed_mocap_publisher_holds_then_lands_and_returns(tmp_path):
     zport, mport = _ports()
     proc = start_emulator(mport, zport, log_path=tmp_path / "emu.log")
@@ -307,6 +309,7 @@ _STATION_PROCESS = textwrap.dedent(
 )
 
 
+@pytest.mark.realtime
 def test_killed_station_process_failsafe_lands_and_reengage_waits_for_a_stream(tmp_path):
     """SIGKILL a real station process mid-flight: the emulator holds, then lands (seen on
     its mocap stream); a new client takes over and OFFBOARD is refused until its setpoint

@@ -63,6 +63,7 @@ def test_lockstep_flight_over_mavlink_and_zenoh(ports, tmp_path):
     assert flight.link_counters == {} and flight.mocap_rejected == {}
 
 
+@pytest.mark.realtime
 def test_realtime_smoke_flight(ports, tmp_path):
     zport, mport = ports
     proc = start_emulator(mport, zport, log_path=tmp_path / "emu.log")

@@ -18,7 +18,7 @@ Two implementations of the same equations live here:
   so it reads like the paper; the reference that tests compare against.
 - :class:`RigidBody`: the same equations in plain-float arithmetic with ``J⁻¹`` precomputed,
   for the plant's inner loop (on 13-element vectors Python floats beat NumPy's per-call
-  overhead several times over; see ``bench/plant.py``).
+  overhead several times over; see ``groundstation/bench/plant.py``).
 """
 
 from __future__ import annotations

@@ -202,8 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_bench_station(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from bench.station import run
+    from groundstation.bench.station import run
 
     print(
         json.dumps(
@@ -343,8 +342,7 @@ def _cmd_study_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_plant(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from bench.plant import run
+    from groundstation.bench.plant import run
 
     result = run(args.json)
     print(json.dumps(result, indent=2))
@@ -352,8 +350,7 @@ def _cmd_bench_plant(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_solver(args: argparse.Namespace) -> int:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from bench.solver import MODELS, mpc_for, run
+    from groundstation.bench.solver import MODELS, mpc_for, run
 
     def choice(flag: str, text: str, allowed) -> tuple[str, ...]:
         picked = tuple(v.strip() for v in text.split(",") if v.strip())

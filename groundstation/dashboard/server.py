@@ -285,7 +285,8 @@ class Dashboard:
         returns it, or None for nothing to draw. The caller pays one append; the frame's
         construction and checks run beside the loop, not in its step (building a
         :class:`DashboardFrame` in a 100 Hz loop cost it about 0.1 ms a step on this
-        machine: ``bench/dashboard.py``). ``args`` must not be changed afterwards. A builder
+        machine: ``groundstation/bench/dashboard.py``). ``args`` must not be changed afterwards. A
+        builder
         that raises counts as a rejected frame and is shown as a render error."""
         if not callable(build):
             raise TypeError(f"push_later() takes a callable, got {type(build).__name__}")

@@ -1,6 +1,7 @@
 """The station core's step in process, back to back or after a sleep (the idle-CPU cost).
 
-    .venv/bin/python -m bench.station_step [--sim-s 30] [--sleep-ms 0] [--controller NAME]
+    .venv/bin/python -m groundstation.bench.station_step [--sim-s 30] [--sleep-ms 0]
+        [--controller NAME]
 
 Flies the paper's payload experiment in process (``fly_in_process``, lockstep, no sockets)
 and reports the median wall time of ``StationCore.step``, of its L1 step and of its MPC

@@ -1,6 +1,6 @@
 """Soak: a long realtime flight with mocap dropouts, the station logging as always.
 
-    python -m bench.soak [--duration 600] [--controller NAME] [--dropout 0.01]
+    python -m groundstation.bench.soak [--duration 600] [--controller NAME] [--dropout 0.01]
                          [--jitter-ms 5] [--no-probe] [--tracemalloc]
                          [--json FILE] [--keep-log DIR]
 
@@ -25,7 +25,8 @@ an operator would; holds and resumes are counted. Reported (JSON, default
 * log completeness: steps flown against steps and inputs in the MCAP read back with
   ``open_run`` (and its problems), poses logged, tlog packets handed over against read back;
 * mocap: samples lost on the way (the watchdog's sequence gaps), rejects, holds;
-* each deadline miss, attributed (``bench.stalls``): a stall probe per CPU runs alongside,
+* each deadline miss, attributed (``groundstation.bench.stalls``): a stall probe per CPU runs
+  alongside,
   each its own ``SCHED_FIFO`` process pinned to its CPU. A miss whose latency, less the time
   inside it in which every CPU stood still, is within the period is a ``machine stall``
   (less the time any CPU stood still: a ``vCPU stall``). Also the probes' stall windows,
@@ -55,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.stalls import (
+from groundstation.bench.stalls import (
     Miss,
     StallProbes,
     any_stalled,
@@ -66,7 +67,7 @@ from bench.stalls import (
     stall_summary_of,
 )
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path("bench/results")  # relative to the working directory, as the other benches
 
 
 def rss_mb(pid: int | str = "self") -> float:
@@ -302,7 +303,7 @@ def run(
     stall_summary = None if stalls is None else stall_summary_of(stalls, t0)
     result = {
         "date": dt.date.today().isoformat(),
-        "command": f"python -m bench.soak --duration {duration_s:g} --dropout "
+        "command": f"python -m groundstation.bench.soak --duration {duration_s:g} --dropout "
         f"{dropout_probability:g} --jitter-ms {1e3 * jitter_s:g}"
         + (f" --controller {controller}" if controller else "")
         + ("" if stall_probe else " --no-probe")

@@ -1,6 +1,7 @@
 """Does the RTI (Gauss–Newton or SQP) converge on the MPC problems of an Int flight?
 
-    python bench/rti_convergence.py [--duration 6] [--every 25] [--knode PATH] [--mpc NAME]
+    python -m groundstation.bench.rti_convergence [--duration 6] [--every 25] [--knode PATH]
+        [--mpc NAME]
                                     [--json FILE]
 
 Flies a Case 2 circle (3 m, 1 m/s) with the IPOPT reference back-end, keeps every

@@ -1,9 +1,11 @@
 """How far each fast back-end's first input is from IPOPT's, at the states it flies through.
 
-    python -m bench.solver_shadow [--backends rti,sqp] [--every 10] [--flights 8] [--jobs 2]
+    python -m groundstation.bench.solver_shadow [--backends rti,sqp] [--every 10] [--flights 8]
+        [--jobs 2]
                                   [--json FILE]
 
-The flight RMSE ratio of ``bench.solver_flights`` is what the goal names, but one flight's
+The flight RMSE ratio of ``groundstation.bench.solver_flights`` is what the goal names, but one
+flight's
 RMSE moves by ±20 % with a change of rounding. This bench asks the question behind it
 directly: every ``--every``-th control step of a flight flown by the fast back-end, an IPOPT
 twin (``full_ipopt``, warm-started from its own last solution) solves the same problem (the
@@ -20,14 +22,14 @@ import json
 
 import numpy as np
 
-from bench.solver_flights import SCENARIOS, TRAJECTORIES, fly_all, parse_backends
+from groundstation.bench.solver_flights import SCENARIOS, TRAJECTORIES, fly_all, parse_backends
 
 
 def shadow_flight(
     controller: str, backend: str, scenario: str, trajectory: str, duration_s: float, every: int
 ) -> dict:
     """One flight of ``backend`` with an IPOPT twin solving every ``every``-th step."""
-    from bench.solver import fly, mpc_for
+    from groundstation.bench.solver import fly, mpc_for
     from groundstation.control.controllers import build_controller
     from groundstation.experiments.knode_sim import load_sim_knode
 

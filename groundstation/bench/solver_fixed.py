@@ -10,7 +10,8 @@ L1 residual d̂, and the acceleration MPC with the 4-neuron KNODE and σ̂. Weig
 but shaped like a trained residual (accelerations only). The budget is lifted so that every
 solve is measured; the share of steps over the shipped config's budget is reported.
 
-    .venv/bin/python bench/solver_fixed.py [--steps 60] [--ipopt-steps 30] [--hidden 32]
+    .venv/bin/python -m groundstation.bench.solver_fixed [--steps 60] [--ipopt-steps 30]
+        [--hidden 32]
 
 First use compiles the stage functions (about a minute for 32 neurons); later runs load
 them from the codegen cache.

@@ -1,6 +1,7 @@
 """Time the RTI's compiled stage linearization (x_next, A, B over the horizon) per model.
 
-    python bench/stage_jacobians.py [--flags "-O3 -march=native"] [--method auto|ad|chain]
+    python -m groundstation.bench.stage_jacobians [--flags "-O3 -march=native"]
+        [--method auto|ad|chain]
                                     [--hidden 0 32 56]
 
 For each model (0 = nominal, else a full-state KNODE with that many hidden units; 56 is the

@@ -1,6 +1,7 @@
 """Tracking of the fast back-ends against IPOPT over several flights, not one.
 
-    python -m bench.solver_flights [--controller l1_knode_mpc_int] [--backends ipopt,rti,sqp]
+    python -m groundstation.bench.solver_flights [--controller l1_knode_mpc_int]
+        [--backends ipopt,rti,sqp]
                                    [--reference FILE] [--jobs 2] [--json FILE]
 
 One flight's position RMSE is sensitive to tiny differences in the MPC's answers: IPOPT's own
@@ -14,7 +15,8 @@ solver``). Each IPOPT flight with the KNODE-32 takes about 6 min, so the default
 (8 flights × 3 back-ends) takes about 30 min with two jobs.
 
 ``--backends`` takes ``ipopt``, ``rti``, ``sqp``, or one of them with config fields changed,
-such as ``sqp:rti_iterations=3`` or ``ipopt:ipopt_tol=1e-10`` (``bench.solver.mpc_for``).
+such as ``sqp:rti_iterations=3`` or ``ipopt:ipopt_tol=1e-10``
+(``groundstation.bench.solver.mpc_for``).
 ``--reference FILE`` takes the IPOPT rows from an earlier run's JSON instead of flying them
 again (a few minutes instead of 30). Its flights are deterministic, so this is exact as long
 as the IPOPT path, the plant and the controller have not changed since that run: the rows
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.solver import BACKENDS, mpc_for
+from groundstation.bench.solver import BACKENDS, mpc_for
 
 SCENARIOS = ("case2", "case3")
 TRAJECTORIES = (
@@ -54,7 +56,7 @@ def config_digest(name: str) -> str:
 def fly_backend(
     controller: str, backend: str, scenario: str, trajectory: str, duration_s: float
 ) -> dict:
-    from bench.solver import fly, mpc_for
+    from groundstation.bench.solver import fly, mpc_for
     from groundstation.control.controllers import build_controller
     from groundstation.experiments.knode_sim import load_sim_knode
     from groundstation.experiments.results import git_commit

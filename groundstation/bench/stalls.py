@@ -1,7 +1,9 @@
 """A machine-stall probe, and the attribution of deadline misses to the stalls it saw.
 
-    python -m bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]   # one probe
-    python -m bench.stalls --baseline 60 [--json FILE]   # a probe per CPU alone, summarised
+    python -m groundstation.bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]
+        # one probe
+    python -m groundstation.bench.stalls --baseline 60 [--json FILE]
+        # a probe per CPU alone, summarised
 
 The probe is a sleeper in a process of its own, as ``cyclictest`` is: it sleeps to the next
 multiple of the period and records each wake-up more than ``late-ms`` after it was due, as a
@@ -295,14 +297,13 @@ class StallProbes:
         return self.out_dir / f"stalls_cpu{cpu}.json"
 
     def start(self) -> StallProbes:
-        root = Path(__file__).resolve().parent.parent
         for cpu in self.cpus:
             args = [
-                sys.executable, "-m", "bench.stalls", "--out", str(self._out(cpu)),
+                sys.executable, "-m", "groundstation.bench.stalls", "--out", str(self._out(cpu)),
                 "--cpu", str(cpu), "--period-ms", repr(1e3 * self.period_s),
                 "--late-ms", repr(1e3 * self.late_s),
             ]  # fmt: skip
-            self.procs.append(subprocess.Popen(args, cwd=root))
+            self.procs.append(subprocess.Popen(args))
         return self
 
     def stop(self, timeout_s: float = 10.0) -> dict:
@@ -347,7 +348,7 @@ def baseline(duration_s: float, json_path: str | Path | None = None) -> dict:
     minutes = duration_s / 60.0
     result = {
         "date": dt.date.today().isoformat(),
-        "command": f"python -m bench.stalls --baseline {duration_s:g}",
+        "command": f"python -m groundstation.bench.stalls --baseline {duration_s:g}",
         "duration_s": duration_s,
         "load_average_end": [round(x, 2) for x in os.getloadavg()],
         "stalls_per_min_per_cpu": [round(len(w) / minutes, 1) for w in per_cpu],

@@ -25,7 +25,8 @@ Two latencies per step: ``compute`` (wake-up to step done: solve + frame + push)
 ``tick`` (scheduled tick to step done: adds the sleep's overshoot and any wait for the
 GIL held by the render or viser threads, the cost a thread-based GUI can impose).
 
-    .venv/bin/python -m bench.dashboard [--duration 30] [--alternate ROUNDS] [--json PATH]
+    .venv/bin/python -m groundstation.bench.dashboard [--duration 30] [--alternate ROUNDS]
+        [--json PATH]
 
 ``--alternate ROUNDS`` runs only cases 1, 2 and 4 (none, dashboard, browser), interleaved:
 ROUNDS rounds of all three, each compared with its own round's ``none``, and reports the
@@ -373,7 +374,7 @@ def main() -> None:
     out = Path(args.json) if args.json else Path("bench/results") / f"dashboard_{today}.json"
     meta = {
         "date": today,
-        "command": "python -m bench.dashboard " + f"--duration {args.duration:g}",
+        "command": "python -m groundstation.bench.dashboard " + f"--duration {args.duration:g}",
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores (shared)",
         "period_s": PERIOD_S,
         "duration_s_each": args.duration,

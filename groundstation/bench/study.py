@@ -1,8 +1,10 @@
 """Time flights of each controller of the simulation study and extrapolate the full sweep.
 
-    python bench/study.py [--config sim_fig3] [--points 2] [--jobs 2] [--json FILE]
-    python bench/study.py --online-updates   # one KNODE-MPC-Online update, torch vs casadi
-    python bench/study.py --table DIR/summary.json   # the README's tables from a finished run
+    python -m groundstation.bench.study [--config sim_fig3] [--points 2] [--jobs 2] [--json FILE]
+    python -m groundstation.bench.study --online-updates
+        # one KNODE-MPC-Online update, torch vs casadi
+    python -m groundstation.bench.study --table DIR/summary.json
+        # the README's tables from a finished run
 
 Flies ``--points`` grid points (spread over the grid: slowest and fastest references) with
 every controller, in this process, one after the other, after one warm-up flight per

@@ -13,7 +13,8 @@ As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
 the CPU time the hypervisor took from the VM during the flight (``cpu_steal_s``, from
 ``/proc/stat``): the blips measured here were the emulator's own periods running 20-80 ms
 late, at the moments of steal. Each miss is attributed with a stall probe per CPU
-(``bench.stalls``; ``probe=False`` / ``--no-probe`` turns them off): this VM's hypervisor
+(``groundstation.bench.stalls``; ``probe=False`` / ``--no-probe`` turns them off): this VM's
+hypervisor
 reports almost no steal, but the probes see its CPUs stop.
 """
 
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.stalls import (
+from groundstation.bench.stalls import (
     StallProbes,
     attribute_misses,
     count_causes,

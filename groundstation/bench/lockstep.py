@@ -1,6 +1,6 @@
 """Lockstep speed of the SITL emulator: simulated seconds per wall-clock second.
 
-    python bench/lockstep.py [--periods N] [--repeats R] [--json FILE]
+    python -m groundstation.bench.lockstep [--periods N] [--repeats R] [--json FILE]
 
 Three cases, each the median (and range) of R runs of N control periods (10 ms each):
 
