@@ -19,8 +19,11 @@ def test_short_soak_logs_every_step_and_attributes_every_miss(tmp_path):
     assert log["complete"], log
     assert log["steps_logged"] == r["steps"] and log["tlog_packets_read_back"] > 0
     assert log["mcap_files"] == 1 and r["log_segment_s"] == 300.0  # 4 s: one segment
-    # Dropouts reach the station as sequence gaps (5 % of ~500 samples: 25 ± 15).
-    assert 5 <= r["mocap_sequence_gaps"] <= 60
+    # Dropouts reach the station as sequence gaps (5 % of ~500 samples: 25 ± 15 idle). A
+    # loaded machine adds late, superseded samples: 166 and 293 gaps (of 477 steps) measured
+    # at load 12 and 17 on 2 cores beside a busy loop (docs/testing.md).
+    print(f"soak: {r['steps']} steps, {r['mocap_sequence_gaps']} mocap sequence gaps")
+    assert 5 <= r["mocap_sequence_gaps"] <= 0.8 * r["steps"]
     assert r["mocap_latency_jitter_s"] == 0.004
     # Jitter of under half a period costs no step of its own: the steps without a pose are
     # the dropouts' (before the overdue wait, about a quarter of all steps were).

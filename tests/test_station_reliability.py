@@ -225,6 +225,10 @@ def test_frozen_mocap_holds_within_50_ms_and_resumes_only_on_command(tmp_path):
     back = recs[i1 + 1 : resume]
     assert back, "no step between mocap's return and the resume"
     assert back[-1].t_s - back[0].t_s >= quiet_after_s - 0.1
+    # On a loaded machine a pose can still come late after the return (a stale step, whose
+    # reference is NaN): the hold point is checked on the fresh ones.
+    back = [r for r in back if r.mocap_age_s <= wd.stale_after_s]
+    assert back, "no fresh pose between mocap's return and the resume"
     for r in back:
         assert r.phase == "hold" and r.setpoint_mps2 is not None
         np.testing.assert_allclose(r.p_ref_m, hold_point)

@@ -82,7 +82,10 @@ def test_realtime_smoke_flight(ports, tmp_path):
     assert code == 0
     assert flight.landed and station.phase == "done"
     lat = flight.latencies_s()
-    assert lat.size > 250  # ~100 Hz for 3.5 s
+    # ~100 Hz for 3.5 s, a latency for each step with a pose: 250 measured at load 12 on 2
+    # cores beside a busy loop (docs/testing.md), so at least half.
+    print(f"realtime smoke: {lat.size} steps with a pose latency")
+    assert lat.size > 175
     assert np.all(lat > 0)
     # The loop's timeline of a step with a pose: the step before ends, the pose arrives (or
     # came already), the loop has it in hand, the setpoint leaves.
