@@ -72,6 +72,7 @@ def test_knode_controller_needs_a_model():
         build_controller("knode_mpc", None)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PAPER_SIX)
 def test_every_controller_flies_a_short_circle(name, knode):
     r = fly(name, knode, "case2", duration_s=4.0)

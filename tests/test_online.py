@@ -145,6 +145,7 @@ def test_relearning_lowers_the_prediction_error_on_coming_data():
     assert learner.update_now() is None  # no new window yet
 
 
+@pytest.mark.slow
 def test_relearning_on_top_of_an_offline_model_absorbs_a_payload():
     """Base KNODE learned 0.04 kg; in flight the vehicle weighs 0.05 kg (a payload)."""
     torch.set_num_threads(1)

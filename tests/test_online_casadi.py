@@ -58,6 +58,7 @@ def _torch_rhs(theta_frozen, theta_block):
     return block, lambda x, u: f_torch(x, u) + frozen(x, u) + block(x, u)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("substeps", [1, 2])
 def test_step_agrees_with_torchdiffeq(trainers, substeps):
     """Kutta's 3/8 rule written out = torchdiffeq's rk4, to 1e-10 of the state."""

@@ -103,6 +103,7 @@ def test_rti_iterated_to_convergence_matches_ipopt(qp_solver, model):
         np.testing.assert_allclose(b.x_traj[:, :3], a.x_traj[:, :3], atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hidden", [0, 4])
 def test_one_rti_iteration_per_step_tracks_like_ipopt_on_a_circle(hidden):
     """Closed loop on a 1 m circle at 1 m/s, true mass 0.04 kg vs nominal 0.03 kg (the
@@ -156,6 +157,7 @@ def test_cache_is_reused_and_theta_is_a_parameter(tmp_cache):
     assert codegen.STATS.compiled == before + 2
 
 
+@pytest.mark.slow
 def test_cache_is_invalidated_when_the_network_layout_changes(tmp_cache):
     before = codegen.STATS.compiled
     FullStateMpc(cfg("rti"), NOMINAL, KnodeLayout(hidden=1))
@@ -314,6 +316,7 @@ def test_chain_rule_lagrangian_hessian_matches_ad_of_the_expanded_rk4(substeps):
         assert np.max(np.abs(first - want)) > 1e-2 * np.max(np.abs(want))
 
 
+@pytest.mark.slow
 def test_sqp_with_the_lagrangian_hessian_converges_quadratically_to_ipopt():
     """From IPOPT's optimum with the inputs perturbed by 1 % of their range, one QP per call
     with the Lagrangian Hessian (Newton's method) is within 1e-4 of IPOPT's plan after two
@@ -437,6 +440,7 @@ def _cheap_sqp(**kw) -> FullStateMpc:
     return FullStateMpc(cfg("rti", **(config | kw)), NOMINAL, layout, True)
 
 
+@pytest.mark.slow
 def test_partial_hessian_and_first_qp_jacobians_converge_to_ipopt_over_steps():
     """Steps that re-evaluate 2 of the 8 stages' Hessian blocks and keep the first QP's
     Jacobians for their later QPs still have IPOPT's optimum as their fixed point: stepped on
@@ -514,6 +518,7 @@ def test_partial_hessian_shifts_the_kept_blocks_and_refreshes_stages_in_turn():
     assert sorted(turns) == list(range(n))  # every stage once in four steps of two
 
 
+@pytest.mark.slow
 def test_first_qp_jacobians_keep_a_and_b_and_evaluate_the_dynamics_at_the_new_point():
     """With ``rti_jacobians = "first_qp"`` a later QP of the step keeps the first QP's A and
     B, and its F is the dynamics at its own linearization point (what ``every_qp`` gets

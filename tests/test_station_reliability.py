@@ -471,7 +471,11 @@ def test_nan_and_inf_measurements_are_counted_and_dropped_at_the_edges():
 
 
 def test_solver_exceptions_overruns_and_nan_plans_fall_back_to_finite_setpoints(monkeypatch):
-    core = _short_station("l1_mpc")
+    # The MPC's clock is the test's: a loaded machine made a plain hover solve overrun the
+    # 10 ms budget (a "shifted" step among the first 60, docs/testing.md); overruns here are
+    # the injected ones only.
+    now_s = [0.0]
+    core = _short_station("l1_mpc", mpc_clock=lambda: now_s[0])
     mpc = core.controller.mpc
     backend = mpc._core.backend
     real_solve = backend.solve
@@ -508,7 +512,7 @@ def test_solver_exceptions_overruns_and_nan_plans_fall_back_to_finite_setpoints(
     budget = mpc.config.budget_s
 
     def late(*args, **kw):
-        time.sleep(1.5 * budget)  # an answer after the deadline is not used
+        now_s[0] += 1.5 * budget  # an answer after the deadline is not used
         return real_solve(*args, **kw)
 
     overruns = d.n_overruns

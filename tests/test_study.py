@@ -27,6 +27,7 @@ def quick_run(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_quick_profile_writes_the_documented_schema(quick_run):
     out, summary = quick_run
     with (out / "flights.csv").open() as fh:

@@ -138,6 +138,7 @@ def test_torchdiffeq_step_matches_the_plants_dopri5(flight):
 # ---- training -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_knode_beats_the_nominal_model_on_held_out_data(trained):
     _, report = trained
     for group in ("p", "v"):
@@ -246,6 +247,7 @@ def _accel_flight(seconds: float, rate_hz: float, seed: int) -> FlightData:
     return FlightData(t, x, a)
 
 
+@pytest.mark.slow
 def test_ground_station_accel_model_learns_its_residual():
     torch.set_num_threads(1)
     config = load_training_config("gs_knode4")
