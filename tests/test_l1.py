@@ -269,6 +269,34 @@ def test_batched_and_per_sample_residual_agree(mode):
     assert np.abs(out[0]).max() > 1e-3  # the residual did enter
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_residual_is_evaluated_at_the_input_the_config_names(mode):
+    """``residual_input``: "baseline" evaluates d_θ,z at ``u_baseline`` and the nominal part at
+    the applied input; "applied" (eq. 6 as written) ignores ``u_baseline``. With a linear
+    residual d = c a on z = v the difference of the two predictions is c (a − a_b) T, closed."""
+    c = np.array([0.5, -1.0, 2.0])
+
+    def d_lin(x6, a):
+        return np.broadcast_to(c * np.asarray(a), (*np.shape(x6)[:-1], 3))
+
+    x6, x6b = np.array([0, 0, 1, 0.2, 0, 0]), np.array([0.002, 0, 1, 0.25, 0.01, 0])
+    a, a_b = np.array([0.3, -0.2, 1.0]), np.array([0.1, 0.1, 0.4])
+    z = {}
+    for choice in ("baseline", "applied"):
+        cfg = L1Config(a_diag=(-2.0,) * 3, predictor_inputs=mode, residual_input=choice)
+        l1 = L1Translational(cfg, 0.01, d_lin, residual_batched=True)
+        s0 = l1.initial_state(x6)
+        z[choice] = l1.step(s0, x6b, a, u_baseline=a_b).z_hat
+        np.testing.assert_array_equal(  # without u_baseline both readings are "applied"
+            l1.step(s0, x6b, a).z_hat, L1Translational(
+                L1Config(a_diag=(-2.0,) * 3, predictor_inputs=mode, residual_input="applied"),
+                0.01, d_lin, residual_batched=True).step(s0, x6b, a).z_hat,
+        )  # fmt: skip
+    # v̂̇ differs by the constant c (a_b − a); over T through e^{AT}: Φ c (a_b − a).
+    phi = np.expm1(-2.0 * 0.01) / -2.0
+    np.testing.assert_allclose(z["baseline"] - z["applied"], phi * c * (a_b - a), rtol=1e-9)
+
+
 # --------------------------------------------------------------------------- recovery of σ
 
 

@@ -21,7 +21,8 @@ from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.control.loop import Controller, ResidualWeights
 from groundstation.control.mpc import MpcSolution
 from groundstation.experiments.knode_sim import load_sim_knode
-from groundstation.models.knode import load_model
+from groundstation.models.knode import NumpyResidual, load_model
+from groundstation.models.nominal import NUMPY, quadrotor_xdot
 from groundstation.reference import flat_to_state, load_trajectory
 from groundstation.station.core import build_station_controller
 from groundstation.station.station_config import DEFAULT_GS_MODEL, load_station_config
@@ -174,8 +175,8 @@ def _spy_l1(ctrl):
     """Record the input each L1 step is told was applied, and the state it returns."""
     seen, step = [], ctrl.l1.step
 
-    def spy(state, x, u):
-        new = step(state, x, u)
+    def spy(state, x, u, **kw):
+        new = step(state, x, u, **kw)
         seen.append((np.array(u), new))
         return new
 
@@ -248,3 +249,117 @@ def test_station_int_holds_the_filtered_estimate_in_the_mpc():
         np.testing.assert_array_equal(l1_seen[k][0], outs[k - 1].u)
     assert np.abs(d_seen[-1]).max() > 1e-5
     assert np.abs(d_seen[-1]).max() < np.abs(l1_seen[-1][1].sigma_hat).max()
+
+
+# --------------------------------------------------------------------------- d_θ's input
+
+
+def _spy_residual(l1):
+    """Record the input at which the L1 predictor evaluates the learned residual."""
+    seen, fn = [], l1.residual_z
+
+    def spy(x, u):
+        seen.append(np.array(u))
+        return fn(x, u)
+
+    l1.residual_z = spy
+    return seen
+
+
+def test_direct_predictor_and_mpc_evaluate_the_residual_at_the_baseline_input():
+    """docs/controllers.md: the predictor's d_θ,z at u_b = ū − u_L1 (the MPC's part of the
+    command), the MPC's d_θ at its own input; the nominal part of eq. (6) at the applied ū."""
+    knode = load_sim_knode()
+    ctrl = build_controller("l1_knode_mpc_direct", knode, mpc_budget_s=LOCKSTEP_BUDGET_S)
+    assert ctrl.l1.config.residual_input == "baseline"
+    res_seen, l1_seen = _spy_residual(ctrl.l1), _spy_l1(ctrl)
+    outs, xs = _full_state_flight(ctrl)
+    assert len(res_seen) == len(outs) - 1  # one batched call per step after the first
+    for k in range(1, len(outs)):
+        prev = outs[k - 1]
+        np.testing.assert_allclose(res_seen[k - 1], prev.mpc_u0, rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(l1_seen[k][0], prev.u)  # the nominal part: ū
+        if k >= 2:  # u_L1 = 0 on the first step (ẑ ← z), then it makes ū and u_b differ
+            assert np.abs(prev.u - prev.mpc_u0).max() > 1e-6
+    # The MPC's model: f(x, u) + d_θ(x, u) at its own decision variable (eqs. 4-5).
+    mpc, x, u = ctrl.mpc, xs[-1], outs[-1].mpc_u0
+    params = np.concatenate([knode.theta, np.zeros(6)])
+    model = np.asarray(mpc.ocp.xdot(x, u, params)).ravel()
+    nominal = quadrotor_xdot(x, u, ctrl.level.nominal, NUMPY)
+    np.testing.assert_allclose(model, nominal + NumpyResidual(knode.layout, knode.theta)(x, u),
+                               rtol=1e-9, atol=1e-9)  # fmt: skip
+
+
+def test_station_predictor_evaluates_the_residual_at_the_baseline_setpoint():
+    cfg = dataclasses.replace(load_station_config(), controller="l1_knode_mpc_direct")
+    ctrl = build_station_controller(cfg, deadline=False)
+    assert ctrl.l1.config.residual_input == "baseline"
+    res_seen = _spy_residual(ctrl.l1)
+    n, _ = ctrl.horizon
+    ref = AccelReference(
+        np.tile([0.0, 0.0, 1.0], (n + 1, 1)), np.zeros((n + 1, 3)), np.zeros((n, 3))
+    )
+    outs = [ctrl.update(k * T, x, ref, T) for k, x in enumerate(_velocities(10))]
+    for k in range(1, len(outs)):
+        np.testing.assert_allclose(res_seen[k - 1], outs[k - 1].mpc_u0, rtol=1e-12, atol=1e-15)
+    assert np.abs(outs[-1].u_l1).max() > 1e-4
+
+
+class _ZLoopMpc:
+    """A "perfect" MPC on the model ``v̇ = a + d_θ(a)``, ``d_θ(a) = c a``: the a whose model
+    acceleration is a PD law's on the height error (the level's reference is z_ref)."""
+
+    class config:
+        horizon_steps, dt_s = 1, 0.01
+
+    def __init__(self, c, kp=4.0, kd=4.0):
+        self.c, self.kp, self.kd = c, kp, kd
+
+    def reset(self):
+        pass
+
+
+class _ZLoopLevel(_StubLevel):
+    def __init__(self, l1, c):
+        self.mpc, self.l1 = _ZLoopMpc(c), l1
+
+    def solve(self, t_s, x, reference, theta, d_hat, elapsed_s):
+        m = self.mpc
+        a_des = np.array([0.0, 0.0, -m.kp * (x[2] - reference) - m.kd * x[5]])
+        u0 = a_des / (1.0 + m.c)  # u + c u = a_des
+        return MpcSolution(u0, u0[None, :], np.zeros((2, 6)), "pd", True, 0.0, 1, "none")
+
+    def limit(self, u):
+        return u
+
+
+@pytest.mark.parametrize("residual_input", ["applied", "baseline"])
+def test_direct_steady_height_error_with_a_steep_learned_residual(residual_input):
+    """Plant v̇ = ū + c ū + w (the learned d_θ = c a is right, w a payload's pull). With d_θ at
+    ū in the predictor, σ̂ → ε w (ε = e^{AT}, eq. 9's lag), u_L1 → −ε w, and the MPC never sees
+    d_θ(ū) − d_θ(u_b) = c u_L1: the PD loop settles at e = (1 − ε − c ε) w / kp. At u_b the
+    predictor's σ = c u_L1 + w includes it, u_L1 → −ε w / (1 + c ε), and only the lag is left:
+    e = (1 − ε) w / ((1 + c ε) kp)."""
+    c, w, kp = 1.5, -0.5, 4.0  # slope of d_θ, payload (m/s²), PD gain (1/s²)
+    base = load_l1_config("gs_translational")
+    cfg = dataclasses.replace(base, residual_input=residual_input, sigma_bound=None)
+
+    def d_theta(x6, a):  # the v̇ rows of a residual c a on z
+        a = np.broadcast_to(a, (*np.shape(x6)[:-1], 3))
+        return np.stack([0 * a[..., 0], 0 * a[..., 1], c * a[..., 2]], axis=-1)
+
+    l1 = L1Translational(cfg, T, d_theta, residual_batched=True)
+    ctrl = Controller("z_direct", T, _ZLoopLevel(l1, c), ResidualWeights(), "direct")
+    x, z_ref = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), 1.0
+    for k in range(12000):  # 120 s: the z filter (0.75 rad/s) and the PD loop settle
+        u = ctrl.update(k * T, x, z_ref).u
+        a_z = u[2] + c * u[2] + w  # the plant over one period, exact for constant a
+        x = x + np.array([0, 0, x[5] * T + 0.5 * a_z * T * T, 0, 0, a_z * T])
+    e = x[2] - z_ref
+    decay = np.exp(base.a_diag[2] * T)
+    if residual_input == "applied":
+        expected = (1 - decay - c * decay) * w / kp  # +18 cm: above the reference
+    else:
+        expected = (1 - decay) * w / ((1 + c * decay) * kp)  # −1 mm
+    np.testing.assert_allclose(e, expected, rtol=0.02)
+    assert abs(x[5]) < 1e-6  # settled

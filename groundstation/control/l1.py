@@ -142,6 +142,14 @@ class L1Config:
     passes the matched channels through the low-pass filter first, ``G [F σ̂_m; σ̂_um]``
     (:meth:`L1Adaptive.d_hat_filtered`; in the translational form ``F σ̂ = −u_L1``), as the
     paper's physical experiments filter σ̂ "for both proposed schemes" (Sec. IV-B)."""
+    residual_input: Literal["baseline", "applied"] = "baseline"
+    """The input at which the predictor evaluates the learned residual ``d_θ,z`` of eq. (6):
+    "baseline" is ``u_b = ū − u_L1``, the MPC's part of the applied command, at which the MPC's
+    own model (eqs. 4-5) evaluates it, so the two agree and σ̂ is what the MPC's model lacks;
+    "applied" is ``ū = u_b + u_L1``, eq. (6) read literally, which leaves the change
+    ``d_θ(ū) − d_θ(u_b)`` unseen by both (a steady bias in Direct). The same in Int, where
+    ``ū = u*_0``. The nominal part and ``G1 ū`` always take the applied ū. See
+    docs/controllers.md."""
 
     @model_validator(mode="after")
     def _sizes(self) -> L1Config:
@@ -251,6 +259,15 @@ def _finite_vector(name: str, value: ArrayLike, size: int) -> Array:
             f"L1: {name} has non-finite entries at {np.flatnonzero(~np.isfinite(v))}"
         )
     return v
+
+
+def _residual_input(
+    config: L1Config, u_applied: Array, u_baseline: ArrayLike | None, size: int
+) -> Array:
+    """The input at which the predictor evaluates the residual (``L1Config.residual_input``)."""
+    if u_baseline is None or config.residual_input == "applied":
+        return u_applied
+    return _finite_vector("u_baseline", u_baseline, size)
 
 
 def _check_config(config: L1Config, dim: int, form: str) -> None:
@@ -399,10 +416,11 @@ class L1Adaptive(_IntEstimate):
         u = _finite_vector("u_bar", u_bar, INPUT_DIM)
         return self._z_dynamics(x, u)
 
-    def _z_dynamics(self, x: Array, u: Array) -> Array:
+    def _z_dynamics(self, x: Array, u: Array, u_res: Array | None = None) -> Array:
+        """Nominal rows at the applied ``u``, the residual at ``u_res`` (default ``u``)."""
         f = quadrotor_xdot(x, u, self.nominal, NUMPY)[Z_ROWS]
         if self.residual_z is not None:
-            f = f + self._residual(x, u)
+            f = f + self._residual(x, u if u_res is None else u_res)
         return f
 
     def _residual(self, x: Array, u: Array) -> Array:
@@ -421,19 +439,29 @@ class L1Adaptive(_IntEstimate):
             x_prev=_frozen(x),
         )
 
-    def step(self, state: L1State, x: ArrayLike, u_bar: ArrayLike) -> L1State:
+    def step(
+        self,
+        state: L1State,
+        x: ArrayLike,
+        u_bar: ArrayLike,
+        *,
+        u_baseline: ArrayLike | None = None,
+    ) -> L1State:
         """One control step: predictor ``k−1 → k`` (eq. 6, RK5), σ̂(k) (eq. 9), u_L1(k) (eq. 13).
 
         ``x`` is the measurement at step k (13); ``u_bar`` the input actually applied over
-        ``[k−1, k]``, i.e. ``u_b + u_L1`` in the Direct variant, ``u*_0`` in the Int variant.
-        An uninitialized ``state`` is initialised from ``x`` instead. Raises
-        :class:`L1InputError` on a malformed or non-finite ``x`` / ``u_bar``.
+        ``[k−1, k]``, i.e. ``u_b + u_L1`` in the Direct variant, ``u*_0`` in the Int variant;
+        ``u_baseline`` its baseline part ``u_b`` (default ``u_bar``), where the residual is
+        evaluated if ``config.residual_input`` is "baseline". An uninitialized ``state`` is
+        initialised from ``x`` instead. Raises :class:`L1InputError` on a malformed or
+        non-finite ``x`` / ``u_bar``.
         """
         x = self._measurement(x)
         u = _finite_vector("u_bar", u_bar, INPUT_DIM)
+        u_res = _residual_input(self.config, u, u_baseline, INPUT_DIM)
         if not state.initialized:
             return self.initial_state(x)
-        rhs = _FULL_PREDICTORS[self.config.predictor_inputs](self, state, x, u)
+        rhs = _FULL_PREDICTORS[self.config.predictor_inputs](self, state, x, u, u_res)
         z_hat = dopri5_step(rhs, 0.0, np.asarray(state.z_hat), self.sample_time_s)
         if not np.isfinite(z_hat).all():
             raise L1InputError("L1: the state predictor diverged (non-finite ẑ)")
@@ -467,10 +495,11 @@ class L1Adaptive(_IntEstimate):
         """The state before the first measurement (Algorithms 1-2, line 1)."""
         return L1State.uninitialized()
 
-    def _rhs_hold(self, state: L1State, x: Array, u: Array) -> Derivative:
+    def _rhs_hold(self, state: L1State, x: Array, u: Array, u_res: Array) -> Derivative:
         """Eq. (6) with R, ω, z and the residual of ``x_{k−1}`` held over the step."""
         z_prev = state.x_prev[Z_ROWS]
-        forcing = self._z_dynamics(state.x_prev, u) + self._G(state.x_prev) @ state.sigma_hat
+        forcing = self._z_dynamics(state.x_prev, u, u_res)
+        forcing = forcing + self._G(state.x_prev) @ state.sigma_hat
         a = self._a
 
         def rhs(_t: float, z_hat: Array) -> Array:
@@ -478,7 +507,7 @@ class L1Adaptive(_IntEstimate):
 
         return rhs
 
-    def _rhs_interpolate(self, state: L1State, x: Array, u: Array) -> Derivative:
+    def _rhs_interpolate(self, state: L1State, x: Array, u: Array, u_res: Array) -> Derivative:
         """Eq. (6) along the straight line from ``x_{k−1}`` to ``x_k`` (quaternion renormalised).
 
         The measured terms do not depend on ẑ, so they are evaluated for all Dormand–Prince
@@ -497,7 +526,7 @@ class L1Adaptive(_IntEstimate):
             xs[:, QUAT] /= np.linalg.norm(xs[:, QUAT], axis=1, keepdims=True)
             f = quadrotor_xdot(xs, u, self.nominal, NUMPY)[:, Z_ROWS]
             if self.residual_z is not None:
-                f = f + _residual_rows(self.residual_z, self.residual_batched, xs, u, FULL_DIM)
+                f = f + _residual_rows(self.residual_z, self.residual_batched, xs, u_res, FULL_DIM)
             f[:, 0:3] += _rotate(xs[:, QUAT], sigma[[4, 5, 0]]) / self._mass  # G σ̂, v rows
             f[:, 3:6] += sigma[1:4] / self._inertia  # G σ̂, ω rows
             return f - a * xs[:, Z_ROWS]
@@ -526,7 +555,7 @@ class L1Adaptive(_IntEstimate):
         return x
 
 
-_FULL_PREDICTORS: dict[str, Callable[[L1Adaptive, L1State, Array, Array], Derivative]] = {
+_FULL_PREDICTORS: dict[str, Callable[[L1Adaptive, L1State, Array, Array, Array], Derivative]] = {
     "hold": L1Adaptive._rhs_hold,
     "interpolate": L1Adaptive._rhs_interpolate,
 }
@@ -626,15 +655,20 @@ class L1Translational(_IntEstimate):
         v_meas: ArrayLike,
         a_applied: ArrayLike,
         x_for_residual: ArrayLike | None = None,
+        *,
+        u_baseline: ArrayLike | None = None,
     ) -> L1TranslationalState:
         """One step: predictor ``k−1 → k`` (RK5), σ̂(k) (eq. 9), u_L1(k) (eq. 13).
 
         ``v_meas``: velocity at k, world m/s; ``a_applied``: the acceleration setpoint sent
         over ``[k−1, k]`` (baseline + u_L1), world m/s²; ``x_for_residual``: ``[p, v]`` at k,
-        needed when there is a residual.
+        needed when there is a residual; ``u_baseline``: the baseline part of ``a_applied``
+        (default ``a_applied``), where the residual is evaluated if ``config.residual_input``
+        is "baseline".
         """
         v, x6 = self._split("v_meas", v_meas)
         a_in = _finite_vector("a_applied", a_applied, TRANSLATIONAL_DIM)
+        a_res = _residual_input(self.config, a_in, u_baseline, TRANSLATIONAL_DIM)
         if x_for_residual is not None:
             x6 = _finite_vector("x_for_residual", x_for_residual, 2 * TRANSLATIONAL_DIM)
         if not state.initialized:
@@ -647,7 +681,7 @@ class L1Translational(_IntEstimate):
         z0 = np.asarray(state.z_hat)
         if self.config.predictor_inputs == "hold":
             if self.residual_z is not None:
-                forcing = forcing + self._residual(state.x_prev, a_in)
+                forcing = forcing + self._residual(state.x_prev, a_res)
             z_hat = self._dp5.step_constant(z0, forcing - a * v_prev)
         else:  # "interpolate": v (and [p, v] for the residual) along the line k−1 → k
             s = _DP5_NODES[:, None]
@@ -655,7 +689,7 @@ class L1Translational(_IntEstimate):
             if x_now is not None:
                 xs = state.x_prev + s * (x_now - state.x_prev)
                 r = r + _residual_rows(
-                    self.residual_z, self.residual_batched, xs, a_in, TRANSLATIONAL_DIM
+                    self.residual_z, self.residual_batched, xs, a_res, TRANSLATIONAL_DIM
                 )
             z_hat = self._dp5.step(z0, r)
         if not np.isfinite(z_hat).all():

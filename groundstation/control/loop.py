@@ -10,7 +10,8 @@ controllers; a controller's config (``configs/controllers/*.toml``) picks the mo
 At step k (docs/controllers.md):
 
 1. the L1 module propagates its predictor (eq. 6) over ``[k−1, k]`` with the command applied
-   then and the new measurement, giving ``σ̂(k)`` (eq. 9) and ``u_L1(k)`` (eq. 13);
+   then (its learned residual at the baseline part ``u_b = ū − u_L1``, where the MPC's model
+   evaluates it) and the new measurement, giving ``σ̂(k)`` (eq. 9) and ``u_L1(k)`` (eq. 13);
 2. Int: the L1 module's own estimate (``mpc_d_hat``: ``G σ̂`` of eq. 10, or its filtered
    variant) becomes a parameter of the MPC's model (eq. 11);
 3. the MPC is solved from ``x(k)`` toward the reference (eq. 4);
@@ -64,7 +65,9 @@ class L1Module(Protocol):
 
     def uninitialized_state(self) -> Any: ...
 
-    def step(self, state: Any, x: np.ndarray, u_applied: np.ndarray) -> Any: ...
+    def step(
+        self, state: Any, x: np.ndarray, u_applied: np.ndarray, *, u_baseline: np.ndarray
+    ) -> Any: ...
 
     def mpc_d_hat(self, state: Any, x: np.ndarray) -> np.ndarray: ...
 
@@ -187,6 +190,7 @@ class Controller:
         ẑ ← z from its own measurement (Algorithms 1-2, line 1)."""
         self.mpc.reset()
         self._u_applied = self.level.hover_input()
+        self._u_baseline = self._u_applied
         self._l1_state = None if self.l1 is None else self.l1.uninitialized_state()
 
     def update(
@@ -201,7 +205,7 @@ class Controller:
         sigma_hat, z_hat = np.zeros(level.sigma_dim), np.zeros(level.z_dim)
         u_l1, d_hat = np.zeros(level.input_dim), None
         if self.l1 is not None:
-            state = self.l1.step(self._l1_state, x, self._u_applied)
+            state = self.l1.step(self._l1_state, x, self._u_applied, u_baseline=self._u_baseline)
             self._l1_state = state
             sigma_hat, z_hat = state.sigma_hat, state.z_hat
             if self.l1_mode == "direct":
@@ -212,6 +216,7 @@ class Controller:
         sol = level.solve(t_s, x, reference, theta, d_hat, elapsed)
         u = level.limit(sol.u0 + u_l1)
         self._u_applied = u
+        self._u_baseline = u - u_l1  # u_b, the MPC's part of what was applied
         self.weights.observe(t_s, x, u)
         return ControlStep(
             u=u,

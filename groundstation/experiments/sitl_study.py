@@ -149,9 +149,13 @@ def _key(spec: SitlSpec) -> str:
     """Hash of the spec and of every config file it reads (a changed file reruns it)."""
     h = hashlib.sha256(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
     emu = load_emulator_config(spec.emulator)
+    station = load_station_config(spec.station)
     files = [
         find_config(spec.emulator, "emulator"),
         find_config(spec.station, "station"),
+        find_config(station.l1, "l1"),
+        find_config(station.mpc, "mpc"),
+        find_config(station.online, "learning"),
         find_config(spec.scenario, "scenarios"),
         find_config(spec.trajectory, "trajectories"),
         find_config(spec.controller, "controllers"),
