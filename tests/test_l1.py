@@ -230,7 +230,7 @@ def test_interpolated_predictor_matches_a_direct_evaluation():
     z_ref = dopri5_step(rhs_ref, 0.0, np.asarray(state.z_hat), T)
     np.testing.assert_allclose(l1.step(state, x_now, u).z_hat, z_ref, rtol=1e-12, atol=1e-12)
     # off the Dormand–Prince nodes the predictor evaluates directly (another integrator)
-    rhs = l1._rhs_interpolate(state, x_now, u)
+    rhs = l1._rhs_interpolate(state, x_now, u, u)
     z_probe = np.asarray(state.z_hat) + 0.1
     np.testing.assert_allclose(rhs(0.37 * T, z_probe), rhs_ref(0.37 * T, z_probe), rtol=1e-12)
 
