@@ -17,25 +17,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("groundstation", "firmware_sim", "quadcommon")
 
-# Work in flight elsewhere, each named so that it cannot grow unnoticed: the benches moving
-# into the package.
-PENDING_FUNCTION_IMPORTS = {
-    ("groundstation/cli/main.py", "groundstation.bench.station"),
-    ("groundstation/cli/main.py", "groundstation.bench.plant"),
-    ("groundstation/cli/main.py", "groundstation.bench.solver"),
-}
+PENDING_FUNCTION_IMPORTS: set[tuple[str, str]] = set()
 PENDING_PRIVATE_IMPORTS: set[tuple[str, str]] = set()
-# The benches, moved into the package as they were (docs/testing.md): their function-level
-# imports, private names and file names are left for the merge of the solver benches.
-PENDING_BENCH_DIR = "groundstation/bench/"
 LINT_IMPORTS = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
 
 
 def _sources():
     for pkg in PACKAGES:
-        for path in sorted((ROOT / pkg).rglob("*.py")):
-            if not str(path.relative_to(ROOT)).startswith(PENDING_BENCH_DIR):
-                yield path
+        yield from sorted((ROOT / pkg).rglob("*.py"))
 
 
 def _module(path: Path) -> str:

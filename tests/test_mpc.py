@@ -271,7 +271,7 @@ def test_bench_solver_rejects_bad_options_before_flying(argv, message, capsys):
 
 def test_bench_backend_variant_is_the_config_with_those_fields_changed():
     """``sqp:rti_iterations=3`` is full_sqp with three QPs per step, nothing else changed."""
-    from groundstation.bench.solver import mpc_for
+    from groundstation.bench.solver.flight import mpc_for
     from groundstation.control.mpc import load_mpc_config
 
     assert mpc_for("sqp") == "full_sqp"
@@ -285,7 +285,7 @@ def test_bench_backend_variant_is_the_config_with_those_fields_changed():
 def test_solver_flights_reference_rows_are_checked(tmp_path):
     """--reference reuses IPOPT rows only when every flight is there and the IPOPT config is
     the one on disk; otherwise it stops with a message naming the problem."""
-    from groundstation.bench import solver_flights as sf
+    from groundstation.bench.solver import flights as sf
 
     def row(scenario, trajectory, digest):
         return {
@@ -316,7 +316,7 @@ def test_solver_flights_reference_rows_are_checked(tmp_path):
 def test_solver_flights_takes_other_flights_and_checks_their_names(tmp_path):
     """--scenarios/--trajectories pick another flight set (e.g. held-out flights): reference
     rows are matched to that set, and an unknown name stops with the available ones."""
-    from groundstation.bench import solver_flights as sf
+    from groundstation.bench.solver import flights as sf
 
     rows = [
         {
@@ -344,7 +344,7 @@ def test_solver_shadow_compares_like_with_like():
     """The shadow bench's IPOPT twin, given the same problems and the same warm starts as an
     IPOPT back-end flying, finds the same first inputs (error 0); the nominal RTI is close to
     it but not equal."""
-    from groundstation.bench.solver_shadow import shadow_flight
+    from groundstation.bench.solver.shadow import shadow_flight
 
     same = shadow_flight("mpc", "ipopt", "case2", "circle_3m_1mps", 0.2, 1)
     assert same["compared_steps"] == 10 and same["twin_failures"] == 0

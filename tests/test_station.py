@@ -308,7 +308,7 @@ def test_a_hold_nobody_resumes_ends_in_a_landing():
 
 
 def test_the_demo_operator_resumes_blips_but_not_outages_or_operator_holds():
-    from groundstation.cli.station_commands import BlipResumer
+    from groundstation.station.operator import BlipResumer
 
     core = build_station_core(_short_config("l1_mpc", duration_s=10.0))
     op = BlipResumer(core, max_blip_s=0.25)

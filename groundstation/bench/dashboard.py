@@ -25,7 +25,7 @@ Two latencies per step: ``compute`` (wake-up to step done: solve + frame + push)
 ``tick`` (scheduled tick to step done: adds the sleep's overshoot and any wait for the
 GIL held by the render or viser threads, the cost a thread-based GUI can impose).
 
-    .venv/bin/python -m groundstation.bench.dashboard [--duration 30] [--alternate ROUNDS]
+    groundstation bench dashboard [--duration 30] [--alternate ROUNDS]
         [--json PATH]
 
 ``--alternate ROUNDS`` runs only cases 1, 2 and 4 (none, dashboard, browser), interleaved:
@@ -353,7 +353,7 @@ def alternate(loop: Loop, rounds: int, duration_s: float) -> dict:
     return {"runs": runs, "summary": summary}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per configuration")
     ap.add_argument(
@@ -364,7 +364,7 @@ def main() -> None:
         help="instead: ROUNDS rounds of none / dashboard / browser, compared within each round",
     )
     ap.add_argument("--json", help="output file (default bench/results/dashboard_<date>.json)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.alternate < 0:
         raise SystemExit("--alternate: give a number of rounds ≥ 1 (0: the usual sequence)")
 
@@ -374,7 +374,7 @@ def main() -> None:
     out = Path(args.json) if args.json else Path("bench/results") / f"dashboard_{today}.json"
     meta = {
         "date": today,
-        "command": "python -m groundstation.bench.dashboard " + f"--duration {args.duration:g}",
+        "command": "groundstation bench dashboard " + f"--duration {args.duration:g}",
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores (shared)",
         "period_s": PERIOD_S,
         "duration_s_each": args.duration,

@@ -1,6 +1,6 @@
 """Soak: a long realtime flight with mocap dropouts, the station logging as always.
 
-    python -m groundstation.bench.soak [--duration 600] [--controller NAME] [--dropout 0.01]
+    groundstation bench soak [--duration 600] [--controller NAME] [--dropout 0.01]
                          [--jitter-ms 5] [--no-probe] [--tracemalloc]
                          [--json FILE] [--keep-log DIR]
 
@@ -66,6 +66,23 @@ from groundstation.bench.stalls import (
     miss_of,
     stall_summary_of,
 )
+from groundstation.station.app import (
+    free_port,
+    start_emulator,
+    station_config_for,
+    stop_process,
+    wait_for_port_owner,
+)
+from groundstation.station.core import build_station_core
+from groundstation.station.recording import (
+    INPUTS_TOPIC,
+    STEP_TOPIC,
+    StationRecorder,
+    open_station_log,
+)
+from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
+from quadcommon.logbook.run import open_run
 
 RESULTS = Path("bench/results")  # relative to the working directory, as the other benches
 
@@ -144,23 +161,6 @@ def run(
     json_path: str | Path | None = None,
     keep_log: str | Path | None = None,
 ) -> dict:
-    from groundstation.station.app import (
-        free_port,
-        start_emulator,
-        station_config_for,
-        stop_process,
-        wait_for_port_owner,
-    )
-    from groundstation.station.core import build_station_core
-    from groundstation.station.recording import (
-        INPUTS_TOPIC,
-        STEP_TOPIC,
-        StationRecorder,
-        open_station_log,
-    )
-    from groundstation.station.runner import fly_over_wire
-    from groundstation.station.station_config import load_station_config
-    from quadcommon.logbook.run import open_run
 
     zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
     cfg = station_config_for(
@@ -303,7 +303,7 @@ def run(
     stall_summary = None if stalls is None else stall_summary_of(stalls, t0)
     result = {
         "date": dt.date.today().isoformat(),
-        "command": f"python -m groundstation.bench.soak --duration {duration_s:g} --dropout "
+        "command": f"groundstation bench soak --duration {duration_s:g} --dropout "
         f"{dropout_probability:g} --jitter-ms {1e3 * jitter_s:g}"
         + (f" --controller {controller}" if controller else "")
         + ("" if stall_probe else " --no-probe")

@@ -1,8 +1,8 @@
 """A machine-stall probe, and the attribution of deadline misses to the stalls it saw.
 
-    python -m groundstation.bench.stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]
+    groundstation bench stalls --out FILE [--cpu N] [--period-ms 1] [--late-ms 2]
         # one probe
-    python -m groundstation.bench.stalls --baseline 60 [--json FILE]
+    groundstation bench stalls --baseline 60 [--json FILE]
         # a probe per CPU alone, summarised
 
 The probe is a sleeper in a process of its own, as ``cyclictest`` is: it sleeps to the next
@@ -26,11 +26,13 @@ one of them, which the probes cannot tell; it is reported as its own cause.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -333,8 +335,6 @@ class StallProbes:
 
 def baseline(duration_s: float, json_path: str | Path | None = None) -> dict:
     """The machine's own stalls: the probes alone, one per CPU, for ``duration_s``."""
-    import datetime as dt
-    import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         probes = StallProbes(Path(tmp)).start()
@@ -348,7 +348,7 @@ def baseline(duration_s: float, json_path: str | Path | None = None) -> dict:
     minutes = duration_s / 60.0
     result = {
         "date": dt.date.today().isoformat(),
-        "command": f"python -m groundstation.bench.stalls --baseline {duration_s:g}",
+        "command": f"groundstation bench stalls --baseline {duration_s:g}",
         "duration_s": duration_s,
         "load_average_end": [round(x, 2) for x in os.getloadavg()],
         "stalls_per_min_per_cpu": [round(len(w) / minutes, 1) for w in per_cpu],

@@ -1,6 +1,6 @@
 """The station core's step in process, back to back or after a sleep (the idle-CPU cost).
 
-    .venv/bin/python -m groundstation.bench.station_step [--sim-s 30] [--sleep-ms 0]
+    groundstation bench station-step [--sim-s 30] [--sleep-ms 0]
         [--controller NAME]
 
 Flies the paper's payload experiment in process (``fly_in_process``, lockstep, no sockets)
@@ -19,12 +19,13 @@ import time
 
 import numpy as np
 
+from firmware_sim.emulator import load_emulator_config
+from groundstation.experiments.inproc import fly_in_process
+from groundstation.station.core import build_station_core
+from groundstation.station.station_config import load_station_config
+
 
 def run(sim_s: float = 30.0, sleep_ms: float = 0.0, controller: str = "l1_knode_mpc_int") -> dict:
-    from firmware_sim.emulator import load_emulator_config
-    from groundstation.experiments.inproc import fly_in_process
-    from groundstation.station.core import build_station_core
-    from groundstation.station.station_config import load_station_config
 
     cfg = dataclasses.replace(load_station_config("default"), controller=controller)
     emu = dataclasses.replace(load_emulator_config("default"), scenario="payload_2g")
@@ -63,12 +64,12 @@ def run(sim_s: float = 30.0, sleep_ms: float = 0.0, controller: str = "l1_knode_
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sim-s", type=float, default=30.0, help="simulated flight, s")
     ap.add_argument("--sleep-ms", type=float, default=0.0, help="sleep before each step, ms")
     ap.add_argument("--controller", default="l1_knode_mpc_int")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.sim_s <= 0 or args.sleep_ms < 0:
         ap.error("--sim-s must be positive and --sleep-ms not negative")
     print(json.dumps(run(args.sim_s, args.sleep_ms, args.controller), indent=2))

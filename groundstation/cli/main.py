@@ -17,6 +17,8 @@ import numpy as np
 
 from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
+from groundstation.bench import BENCHES, run_bench
+from groundstation.bench.options import positive_float
 from groundstation.cli import station_commands
 from groundstation.cli.station_commands import cmd_train_log
 from groundstation.control.controllers import (
@@ -34,16 +36,6 @@ from groundstation.reference import load_trajectory
 from quadcommon.config import ConfigError
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="groundstation", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -54,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         "L1-KNODE-MPC-Int, 1 m circle, 2 g payload at 18.5 s",
     )
     demo.add_argument(
-        "--duration", type=_positive_float, default=None,
+        "--duration", type=positive_float, default=None,
         help="trajectory seconds after take-off and settling (default: 25)",
     )  # fmt: skip
     demo.add_argument("--controller", default="l1_knode_mpc_int")
@@ -69,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--config", default="default", help="station config (configs/station)")
     fly.add_argument("--controller", default=None)
     fly.add_argument("--trajectory", default=None)
-    fly.add_argument("--duration", type=_positive_float, default=None, help="trajectory seconds")
+    fly.add_argument("--duration", type=positive_float, default=None, help="trajectory seconds")
     fly.add_argument("--lockstep", action="store_true", help="the emulator runs --lockstep")
     fly.add_argument("--mavlink", default=None, help="vehicle address, udpout:HOST:PORT")
     fly.add_argument("--zenoh", default=None, help="the emulator's Zenoh endpoint")
@@ -94,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare = sub.add_parser(
         "compare", help="one short in-process flight per controller on Case 2, RMSE table"
     )
-    compare.add_argument("--duration", type=_positive_float, default=8.0, help="s per flight")
+    compare.add_argument("--duration", type=positive_float, default=8.0, help="s per flight")
     compare.add_argument("--scenario", default="case2")
     compare.add_argument("--trajectory", default="circle_3m_1mps")
     compare.add_argument("--knode", default=None, help="KNODE model (default: the shipped one)")
@@ -105,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", default="case2")
     sim.add_argument("--trajectory", default="circle_3m_1mps")
     sim.add_argument("--vehicle", default="crazyflie_sim")
-    sim.add_argument("--duration", type=_positive_float, default=15.0)
+    sim.add_argument("--duration", type=positive_float, default=15.0)
     sim.add_argument("--knode", default=None)
     sim.add_argument("--json", default=None, help="write the metrics to this JSON file")
     sim.set_defaults(func=_cmd_sim)
@@ -131,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     est = study_sub.add_parser("estimation", help="uncertainty estimation test (Fig. 2)")
     est.add_argument("--out", required=True)
     est.add_argument("--knode", default=None)
-    est.add_argument("--duration", type=_positive_float, default=15.0)
+    est.add_argument("--duration", type=positive_float, default=15.0)
     est.set_defaults(func=_cmd_study_estimation)
 
     simst = study_sub.add_parser("sim", help="the simulation study (Fig. 3)")
@@ -160,63 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
         sitl.add_argument("--quick", action="store_true", help="one short run per method (CI)")
         sitl.set_defaults(func=_station("cmd_study_sitl"), deprecated=name == "hil")
 
-    bench = sub.add_parser("bench", help="benchmarks")
-    bench_sub = bench.add_subparsers(dest="bench", required=True)
-    plant = bench_sub.add_parser("plant", help="plant steps per second")
-    plant.add_argument("--json", default=None)
-    plant.set_defaults(func=_cmd_bench_plant)
-    solver = bench_sub.add_parser(
-        "solver", help="closed-loop solve times per model and MPC back-end (IPOPT, RTI, SQP)"
+    bench = sub.add_parser(
+        "bench",
+        help="benchmarks (groundstation bench NAME --help)",
+        description="Benchmarks: " + ", ".join(f"{k} ({v})" for k, v in BENCHES.items()),
     )
-    solver.add_argument("--json", default=None)
-    solver.add_argument("--duration", type=_positive_float, default=15.0)
-    solver.add_argument(
-        "--backends",
-        default="ipopt,rti,sqp",
-        help="comma-separated: ipopt,rti,sqp, or one with changes, e.g. sqp:rti_iterations=3",
-    )
-    solver.add_argument(
-        "--models", default=None, help="comma-separated: nominal,knode32,knode32+l1 (default all)"
-    )
-    solver.add_argument("--knode", default=None, help="KNODE-32 model file (default: shipped)")
-    solver.set_defaults(func=_cmd_bench_solver)
-    station = bench_sub.add_parser(
-        "station", help="mocap -> setpoint latency of the live loop against a realtime emulator"
-    )
-    station.add_argument("--json", default=None)
-    station.add_argument("--duration", type=_positive_float, default=60.0, help="trajectory s")
-    station.add_argument("--controller", default="l1_knode_mpc_int")
-    station.add_argument(
-        "--pin",
-        action="store_true",
-        help="run the station on the last CPU and the emulator on the others (as if the "
-        "vehicle were its own computer); Linux only",
-    )
-    station.add_argument(
-        "--no-probe",
-        action="store_true",
-        help="no stall probes (one SCHED_FIFO sleeper per CPU that attributes the misses)",
-    )
-    station.set_defaults(func=_cmd_bench_station)
+    bench.add_argument("name", choices=sorted(BENCHES), help="which bench")
+    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="the bench's own options")
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 
-def _cmd_bench_station(args: argparse.Namespace) -> int:
-    from groundstation.bench.station import run
-
-    print(
-        json.dumps(
-            run(
-                args.json,
-                duration_s=args.duration,
-                controller=args.controller,
-                pin=args.pin,
-                probe=not args.no_probe,
-            ),
-            indent=2,
-        )
-    )
-    return 0
+def _cmd_bench(args: argparse.Namespace) -> int:
+    return run_bench(args.name, args.bench_args)
 
 
 def _station_io_args(p: argparse.ArgumentParser) -> None:
@@ -338,48 +286,6 @@ def _cmd_study_sim(args: argparse.Namespace) -> int:
     )
     print(json.dumps(summary["mean_rmse"], indent=2))
     print(f"{summary['flights']} flights, {time.perf_counter() - t0:.0f} s; wrote {args.out}")
-    return 0
-
-
-def _cmd_bench_plant(args: argparse.Namespace) -> int:
-    from groundstation.bench.plant import run
-
-    result = run(args.json)
-    print(json.dumps(result, indent=2))
-    return 0
-
-
-def _cmd_bench_solver(args: argparse.Namespace) -> int:
-    from groundstation.bench.solver import MODELS, mpc_for, run
-
-    def choice(flag: str, text: str, allowed) -> tuple[str, ...]:
-        picked = tuple(v.strip() for v in text.split(",") if v.strip())
-        unknown = [v for v in picked if v not in allowed]
-        if unknown or not picked:
-            raise ConfigError(f"{flag}: unknown value(s) {unknown}; choose from {list(allowed)}")
-        return picked
-
-    backends = tuple(v.strip() for v in args.backends.split(",") if v.strip())
-    if not backends:
-        raise ConfigError("--backends: name at least one back-end")
-    for backend in backends:
-        try:
-            mpc_for(backend)
-        except ValueError as exc:
-            raise ConfigError(f"--backends: {exc}") from None
-    models = tuple(MODELS) if args.models is None else choice("--models", args.models, MODELS)
-    if args.knode is not None and not Path(args.knode).is_file():
-        raise ConfigError(f"--knode: no such file: {args.knode}")
-    rows = run(
-        args.json, duration_s=args.duration, backends=backends, models=models, knode_path=args.knode
-    )
-    w = max([7, *(len(r["backend"]) for r in rows)])
-    print(f"{'model':<12} {'backend':<{w}} {'median':>9} {'p99':>9} {'max':>9} {'RMSE m':>7} fb")
-    for r in rows:
-        print(
-            f"{r['model']:<12} {r['backend']:<{w}} {r['median_ms']:>6.2f} ms {r['p99_ms']:>6.2f} ms"
-            f" {r['max_ms']:>6.2f} ms {r['rmse_m']:>7.4f} {r['fallbacks']:>2}"
-        )
     return 0
 
 

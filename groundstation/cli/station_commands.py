@@ -1,5 +1,5 @@
 """The station's subcommands: ``demo``, ``fly``, ``train --log``, ``replay``, ``study sitl``,
-``bench station``. Parsing is in :mod:`.main`; the loops in :mod:`groundstation.station.runner`."""
+Parsing is in :mod:`.main`; the loops in :mod:`groundstation.station.runner`."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from groundstation.station.app import (
     wait_for_port_owner,
 )
 from groundstation.station.core import build_station_core
+from groundstation.station.operator import BlipResumer
 from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
@@ -61,53 +62,6 @@ class _Fanout:
             f = getattr(s, "on_packet", None)
             if f is not None:
                 f(packet)
-
-
-class BlipResumer:
-    """The operator ``demo`` and ``fly`` stand in for: resumes a hold that a mocap *blip* caused.
-
-    The station holds on any pose older than 30 ms and resumes only on a command (issue 10's
-    rule, kept in the core). On a 2-core machine running the emulator, the station and the
-    dashboard, a 30–80 ms gap happens now and then; a person at the dashboard would press
-    "start trajectory" again. This does it when the hold began with a stale pose (not an
-    operator's "stop"), and mocap came back within ``max_blip_s``; a longer outage still
-    waits for an explicit command (or lands). Each resume is said on stderr.
-    ``--strict-hold`` turns it off.
-    """
-
-    def __init__(self, station, inner=None, max_blip_s: float = 0.25) -> None:
-        self.station = station
-        self.inner = inner
-        self.max_blip_s = max_blip_s
-        self.resumed = 0
-        self._stale_events = 0
-        self._blip_hold_since: float | None = None
-        """``_hold_since_s`` of the hold a stale pose began (the one it may resume)."""
-
-    def __call__(self) -> str | None:
-        cmd = self.inner() if self.inner is not None else None
-        st = self.station
-        wd = st.watchdog
-        caused_by_staleness = wd.stale_events > self._stale_events
-        self._stale_events = wd.stale_events
-        if st.phase != "hold":
-            self._blip_hold_since = None
-            return cmd
-        if caused_by_staleness and st._hold_since_s == st._last_t_s:
-            self._blip_hold_since = st._hold_since_s  # this hold began with a stale pose
-        if cmd is not None or self._blip_hold_since != st._hold_since_s:
-            return cmd
-        now = st._last_t_s
-        fresh = wd.age_s(now) <= wd.stale_after_s
-        if fresh and now - st._hold_since_s <= self.max_blip_s:
-            self.resumed += 1
-            self._blip_hold_since = None
-            print(
-                f"groundstation: mocap blip ({1e3 * (now - st._hold_since_s):.0f} ms): resuming",
-                file=sys.stderr,
-            )
-            return "resume"
-        return None
 
 
 def _dashboard(args, station):

@@ -1,6 +1,6 @@
 """Time the RTI's compiled stage linearization (x_next, A, B over the horizon) per model.
 
-    python -m groundstation.bench.stage_jacobians [--flags "-O3 -march=native"]
+    groundstation bench solver jacobians [--flags "-O3 -march=native"]
         [--method auto|ad|chain]
                                     [--hidden 0 32 56]
 
@@ -25,19 +25,19 @@ from dataclasses import replace
 
 import numpy as np
 
+from groundstation import codegen
+from groundstation.control.controllers import load_nominal
+from groundstation.control.mpc import build_full_state_ocp, load_mpc_config
+from groundstation.control.rti import RtiBackend, linearization
+from groundstation.models.knode_layout import KnodeLayout
 
-def main() -> int:
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flags", default=None, help="gcc flags (default: full_rti.toml's)")
     ap.add_argument("--method", choices=["auto", "ad", "chain"], default="auto")
     ap.add_argument("--hidden", type=int, nargs="+", default=[0, 32, 56])
-    args = ap.parse_args()
-
-    from groundstation import codegen
-    from groundstation.control.controllers import load_nominal
-    from groundstation.control.mpc import build_full_state_ocp, load_mpc_config
-    from groundstation.control.rti import RtiBackend, linearization
-    from groundstation.models.knode_layout import KnodeLayout
+    args = ap.parse_args(argv)
 
     os.environ[codegen.CACHE_ENV_VAR] = tempfile.mkdtemp(prefix="stage_jac_")
     config = load_mpc_config("full_rti")

@@ -9,7 +9,7 @@ leaving the socket) median, p90, p99 and max, the core's step time, and the dead
 miss over 60 s. The machine is shared and has 2 cores: the emulator takes one of them.
 
 As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
-(:class:`~groundstation.cli.station_commands.BlipResumer`); the resumes are counted, and so is
+(:class:`~groundstation.station.operator.BlipResumer`); the resumes are counted, and so is
 the CPU time the hypervisor took from the VM during the flight (``cpu_steal_s``, from
 ``/proc/stat``): the blips measured here were the emulator's own periods running 20-80 ms
 late, at the moments of steal. Each miss is attributed with a stall probe per CPU
@@ -20,6 +20,7 @@ reports almost no steal, but the probes see its CPUs stop.
 
 from __future__ import annotations
 
+import argparse
 import datetime as dt
 import json
 import os
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.bench.options import positive_float
 from groundstation.bench.stalls import (
     StallProbes,
     attribute_misses,
@@ -38,6 +40,19 @@ from groundstation.bench.stalls import (
     miss_of,
     stall_summary_of,
 )
+from groundstation.dashboard.station import StationDashboard
+from groundstation.station.app import (
+    free_port,
+    start_emulator,
+    station_config_for,
+    stop_process,
+    wait_for_port_owner,
+)
+from groundstation.station.core import build_station_core
+from groundstation.station.operator import BlipResumer
+from groundstation.station.recording import StationRecorder, open_station_log
+from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_config import load_station_config
 
 
 def run(
@@ -50,18 +65,6 @@ def run(
 ) -> dict:
     """One benchmark flight (module docstring). ``pin``: the station on the last CPU, the
     emulator on the others (restored afterwards)."""
-    from groundstation.cli.station_commands import BlipResumer
-    from groundstation.station.app import (
-        free_port,
-        start_emulator,
-        station_config_for,
-        stop_process,
-        wait_for_port_owner,
-    )
-    from groundstation.station.core import build_station_core
-    from groundstation.station.recording import StationRecorder, open_station_log
-    from groundstation.station.runner import fly_over_wire
-    from groundstation.station.station_config import load_station_config
 
     zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
     cfg = station_config_for(
@@ -96,8 +99,6 @@ def run(
             rec = StationRecorder(log, cfg.mocap_body)
             sinks = [rec.on_step]
             if dashboard:
-                from groundstation.dashboard.station import StationDashboard
-
                 dash = StationDashboard(station, port=free_port())
                 dash.start()
                 sinks.append(dash.on_step)
@@ -164,5 +165,35 @@ def run(
     return result
 
 
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="groundstation bench station", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--json", default=None, help="also write the result to this file")
+    ap.add_argument("--duration", type=positive_float, default=60.0, help="trajectory s")
+    ap.add_argument("--controller", default="l1_knode_mpc_int")
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="run the station on the last CPU and the emulator on the others (as if the "
+        "vehicle were its own computer); Linux only",
+    )
+    ap.add_argument(
+        "--no-probe",
+        action="store_true",
+        help="no stall probes (one SCHED_FIFO sleeper per CPU that attributes the misses)",
+    )
+    args = ap.parse_args(argv)
+    result = run(
+        args.json,
+        duration_s=args.duration,
+        controller=args.controller,
+        pin=args.pin,
+        probe=not args.no_probe,
+    )
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 if __name__ == "__main__":
-    print(json.dumps(run(), indent=2))
+    raise SystemExit(main())

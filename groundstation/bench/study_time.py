@@ -1,9 +1,9 @@
 """Time flights of each controller of the simulation study and extrapolate the full sweep.
 
-    python -m groundstation.bench.study [--config sim_fig3] [--points 2] [--jobs 2] [--json FILE]
-    python -m groundstation.bench.study --online-updates
+    groundstation bench study [--config sim_fig3] [--points 2] [--jobs 2] [--json FILE]
+    groundstation bench study --online-updates
         # one KNODE-MPC-Online update, torch vs casadi
-    python -m groundstation.bench.study --table DIR/summary.json
+    groundstation bench study --table DIR/summary.json
         # the README's tables from a finished run
 
 Flies ``--points`` grid points (spread over the grid: slowest and fastest references) with
@@ -16,6 +16,7 @@ perfect packing on ``jobs`` free cores; the machine is shared, so the real run t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -24,6 +25,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from groundstation.control.controllers import load_nominal
+from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL, load_sim_knode
+from groundstation.experiments.plots import LABELS
+from groundstation.experiments.study import flight_specs, load_study_config, run_flight_spec
+from groundstation.learning.dataset import synthetic_flight
+from groundstation.learning.online import OnlineLearner, load_online_config
+from groundstation.models.nominal import CASADI, quadrotor_xdot, torch_ops
 
 
 def _pick_points(specs, n_points: int):
@@ -36,8 +45,6 @@ def _pick_points(specs, n_points: int):
 
 
 def time_flights(config: str, n_points: int, jobs: int) -> dict:
-    from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL
-    from groundstation.experiments.study import flight_specs, load_study_config, run_flight_spec
 
     cfg = load_study_config(config)
     specs = flight_specs(cfg, quick=False, knode_path=str(SHIPPED_SIM_MODEL))
@@ -91,15 +98,8 @@ def time_flights(config: str, n_points: int, jobs: int) -> dict:
 
 def time_online_update(repeats: int) -> dict:
     """One 80-epoch update of the study's online learner on a 0.16 s window, both trainers."""
-    import dataclasses
 
     import torch
-
-    from groundstation.control.controllers import load_nominal
-    from groundstation.experiments.knode_sim import SHIPPED_SIM_MODEL, load_sim_knode
-    from groundstation.learning.dataset import synthetic_flight
-    from groundstation.learning.online import OnlineLearner, load_online_config
-    from groundstation.models.nominal import CASADI, quadrotor_xdot, torch_ops
 
     torch.set_num_threads(1)
     nominal, ops = load_nominal("crazyflie_sim"), torch_ops()
@@ -133,7 +133,6 @@ def time_online_update(repeats: int) -> dict:
 
 def summary_tables(path: Path) -> str:
     """Markdown: mean RMSE per controller and case, Int's improvement, best-at-point counts."""
-    from groundstation.experiments.plots import LABELS
 
     summ = json.loads(path.read_text())
     mean, imp = summ["mean_rmse"], summ["improvement_of_l1_knode_mpc_int"]
@@ -155,7 +154,7 @@ def summary_tables(path: Path) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="sim_fig3")
     ap.add_argument("--points", type=int, default=2, help="grid points flown per controller")
@@ -163,7 +162,7 @@ def main() -> None:
     ap.add_argument("--online-updates", action="store_true", help="time one online update only")
     ap.add_argument("--table", type=Path, help="print the README tables of a summary.json")
     ap.add_argument("--json", type=Path)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.table:
         print(summary_tables(args.table))
         return

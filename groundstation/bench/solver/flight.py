@@ -9,11 +9,24 @@ state.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import time
+import tomllib
+from pathlib import Path
 
 import numpy as np
+
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.scenario import load_scenario
+from groundstation.bench.options import positive_float
+from groundstation.control.controllers import build_controller
+from groundstation.control.mpc import MpcConfig, load_mpc_config
+from groundstation.experiments.closed_loop import run_flight
+from groundstation.experiments.knode_sim import load_sim_knode
+from groundstation.reference import load_trajectory
+from quadcommon.config import ConfigError
 
 MODELS = {
     "nominal": "mpc",
@@ -27,9 +40,6 @@ def mpc_for(backend: str):
     """The MPC config of a back-end: ``ipopt``, ``rti`` or ``sqp`` (a config name), or such a
     name with fields changed, ``NAME:field=value[:field=value…]`` (values in TOML syntax),
     e.g. ``sqp:rti_iterations=3`` or ``ipopt:ipopt_tol=1e-10``."""
-    import tomllib
-
-    from groundstation.control.mpc import MpcConfig, load_mpc_config
 
     name, *changes = backend.split(":")
     if name not in BACKENDS:
@@ -57,10 +67,6 @@ def mpc_for(backend: str):
 
 def fly(ctrl, scenario: str, trajectory: str, duration_s: float):
     """One closed-loop flight of ``ctrl`` on the simulated Crazyflie (a ``FlightResult``)."""
-    from firmware_sim.airframe import load_vehicle
-    from firmware_sim.scenario import load_scenario
-    from groundstation.experiments.closed_loop import run_flight
-    from groundstation.reference import load_trajectory
 
     return run_flight(
         ctrl,
@@ -104,8 +110,6 @@ def run(
     models: tuple[str, ...] = tuple(MODELS),
     knode_path: str | None = None,
 ) -> list[dict]:
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.knode_sim import load_sim_knode
 
     knode = load_sim_knode(knode_path)
     rows = []
@@ -158,7 +162,53 @@ def run(
     return rows
 
 
-if __name__ == "__main__":
-    import sys
+def _choice(flag: str, text: str, allowed) -> tuple[str, ...]:
+    picked = tuple(v.strip() for v in text.split(",") if v.strip())
+    unknown = [v for v in picked if v not in allowed]
+    if unknown or not picked:
+        raise ConfigError(f"{flag}: unknown value(s) {unknown}; choose from {list(allowed)}")
+    return picked
 
-    run(sys.argv[1] if len(sys.argv) > 1 else None)
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="groundstation bench solver flight", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--json", default=None, help="also write the rows to this file")
+    ap.add_argument("--duration", type=positive_float, default=15.0, help="flight s")
+    ap.add_argument(
+        "--backends",
+        default="ipopt,rti,sqp",
+        help="comma-separated: ipopt,rti,sqp, or one with changes, e.g. sqp:rti_iterations=3",
+    )
+    ap.add_argument(
+        "--models", default=None, help="comma-separated: nominal,knode32,knode32+l1 (default all)"
+    )
+    ap.add_argument("--knode", default=None, help="KNODE-32 model file (default: shipped)")
+    args = ap.parse_args(argv)
+    backends = tuple(v.strip() for v in args.backends.split(",") if v.strip())
+    if not backends:
+        raise ConfigError("--backends: name at least one back-end")
+    for backend in backends:
+        try:
+            mpc_for(backend)
+        except ValueError as exc:
+            raise ConfigError(f"--backends: {exc}") from None
+    models = tuple(MODELS) if args.models is None else _choice("--models", args.models, MODELS)
+    if args.knode is not None and not Path(args.knode).is_file():
+        raise ConfigError(f"--knode: no such file: {args.knode}")
+    rows = run(
+        args.json, duration_s=args.duration, backends=backends, models=models, knode_path=args.knode
+    )
+    w = max([7, *(len(r["backend"]) for r in rows)])
+    print(f"{'model':<12} {'backend':<{w}} {'median':>9} {'p99':>9} {'max':>9} {'RMSE m':>7} fb")
+    for r in rows:
+        print(
+            f"{r['model']:<12} {r['backend']:<{w}} {r['median_ms']:>6.2f} ms {r['p99_ms']:>6.2f} ms"
+            f" {r['max_ms']:>6.2f} ms {r['rmse_m']:>7.4f} {r['fallbacks']:>2}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Tracking of the fast back-ends against IPOPT over several flights, not one.
 
-    python -m groundstation.bench.solver_flights [--controller l1_knode_mpc_int]
+    groundstation bench solver flights [--controller l1_knode_mpc_int]
         [--backends ipopt,rti,sqp]
                                    [--reference FILE] [--jobs 2] [--json FILE]
 
@@ -16,7 +16,7 @@ solver``). Each IPOPT flight with the KNODE-32 takes about 6 min, so the default
 
 ``--backends`` takes ``ipopt``, ``rti``, ``sqp``, or one of them with config fields changed,
 such as ``sqp:rti_iterations=3`` or ``ipopt:ipopt_tol=1e-10``
-(``groundstation.bench.solver.mpc_for``).
+(``groundstation.bench.solver.flight.mpc_for``).
 ``--reference FILE`` takes the IPOPT rows from an earlier run's JSON instead of flying them
 again (a few minutes instead of 30). Its flights are deterministic, so this is exact as long
 as the IPOPT path, the plant and the controller have not changed since that run: the rows
@@ -35,7 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.bench.solver import BACKENDS, mpc_for
+from groundstation.bench.solver.flight import BACKENDS, fly, mpc_for
+from groundstation.control.controllers import build_controller
+from groundstation.experiments.knode_sim import load_sim_knode
+from groundstation.experiments.results import git_commit
+from quadcommon.config import ConfigError, find_config
 
 SCENARIOS = ("case2", "case3")
 TRAJECTORIES = (
@@ -48,7 +52,6 @@ TRAJECTORIES = (
 
 def config_digest(name: str) -> str:
     """SHA-256 of a named back-end's config file."""
-    from quadcommon.config import find_config
 
     return hashlib.sha256(find_config(BACKENDS[name], "mpc").read_bytes()).hexdigest()
 
@@ -56,10 +59,6 @@ def config_digest(name: str) -> str:
 def fly_backend(
     controller: str, backend: str, scenario: str, trajectory: str, duration_s: float
 ) -> dict:
-    from groundstation.bench.solver import fly, mpc_for
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.knode_sim import load_sim_knode
-    from groundstation.experiments.results import git_commit
 
     ctrl = build_controller(
         controller, load_sim_knode(None), mpc=mpc_for(backend), mpc_budget_s=60.0
@@ -112,7 +111,6 @@ def reference_rows(
 
 def check_flights(scenarios: tuple[str, ...], trajectories: tuple[str, ...]) -> None:
     """Exit with a message naming the first scenario or trajectory that does not exist."""
-    from quadcommon.config import ConfigError, find_config
 
     if not scenarios or not trajectories:
         raise SystemExit("--scenarios and --trajectories need at least one name each")
@@ -143,7 +141,7 @@ def summarize(rows: list[dict]) -> dict:
     return summary
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="l1_knode_mpc_int")
     ap.add_argument("--duration", type=float, default=15.0)
@@ -161,7 +159,7 @@ def main() -> int:
     ap.add_argument("--reference", help="take the IPOPT rows from this earlier JSON")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the rows and the summary here")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     backends = parse_backends(args.backends)
     scenarios = tuple(s for s in args.scenarios.split(",") if s)
     trajectories = tuple(t for t in args.trajectories.split(",") if t)

@@ -10,12 +10,22 @@ are noisy; compare ratios measured in one run.
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import time
 from collections.abc import Callable
 
 import numpy as np
+
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.physics.rigid_body import rigid_body_xdot
+from firmware_sim.physics.rotors import allocate
+from firmware_sim.plant import Plant
+from firmware_sim.scenario import Scenario, load_scenario
+from quadcommon.integrators import dopri5_step
+from quadcommon.rotation import omega_matrix, quat_to_rotmat
+from quadcommon.state import GRAVITY_MPS2, hover_state
 
 N_STEPS = 2000
 REPEATS = 7
@@ -37,14 +47,6 @@ def _rate(step: Callable[[], None], n_steps: int, repeats: int) -> dict:
 
 
 def run(json_path: str | None = None, n_steps: int = N_STEPS, repeats: int = REPEATS) -> dict:
-    from firmware_sim.airframe import load_vehicle
-    from firmware_sim.physics.rigid_body import rigid_body_xdot
-    from firmware_sim.physics.rotors import allocate
-    from firmware_sim.plant import Plant
-    from firmware_sim.scenario import Scenario, load_scenario
-    from quadcommon.integrators import dopri5_step
-    from quadcommon.rotation import omega_matrix, quat_to_rotmat
-    from quadcommon.state import GRAVITY_MPS2, hover_state
 
     vehicle = load_vehicle("crazyflie_sim")
     x0 = hover_state((0.0, 0.0, 1.0))
@@ -105,5 +107,15 @@ def run(json_path: str | None = None, n_steps: int = N_STEPS, repeats: int = REP
     return results
 
 
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="groundstation bench plant", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--json", default=None, help="also write the result to this file")
+    args = ap.parse_args(argv)
+    print(json.dumps(run(args.json), indent=2))
+    return 0
+
+
 if __name__ == "__main__":
-    print(json.dumps(run(), indent=2))
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Does the RTI (Gauss–Newton or SQP) converge on the MPC problems of an Int flight?
 
-    python -m groundstation.bench.rti_convergence [--duration 6] [--every 25] [--knode PATH]
+    groundstation bench solver convergence [--duration 6] [--every 25] [--knode PATH]
         [--mpc NAME]
                                     [--json FILE]
 
@@ -25,17 +25,22 @@ import time
 
 import numpy as np
 
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.scenario import load_scenario
+from groundstation.control.controllers import build_controller
+from groundstation.control.ipopt_backend import IpoptBackend
+from groundstation.control.mpc import load_mpc_config
+from groundstation.control.rti import RtiBackend
+from groundstation.experiments.closed_loop import run_flight
+from groundstation.experiments.knode_sim import load_sim_knode
+from groundstation.models.knode_layout import pack_theta, unpack_theta
+from groundstation.reference import load_trajectory
+
 U_RANGE = np.array([0.575, 6e-3, 6e-3, 1.5e-3])  # thrust N, moments N·m (full_rti.toml)
 
 
 def capture(duration_s: float, every: int, knode: str | None) -> tuple[object, list[dict]]:
     """The IPOPT flight's MPC problems, every ``every``-th step, with IPOPT's answers."""
-    from firmware_sim.airframe import load_vehicle
-    from firmware_sim.scenario import load_scenario
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.closed_loop import run_flight
-    from groundstation.experiments.knode_sim import load_sim_knode
-    from groundstation.reference import load_trajectory
 
     ctrl = build_controller("l1_knode_mpc_int", load_sim_knode(knode), mpc="full_ipopt")
     backend = ctrl.mpc._core.backend
@@ -63,7 +68,6 @@ def capture(duration_s: float, every: int, knode: str | None) -> tuple[object, l
 
 def variants(ctrl, params: np.ndarray) -> dict[str, np.ndarray]:
     """The problem's parameters with the network's output scale zeroed and/or σ̂ zeroed."""
-    from groundstation.models.knode_layout import pack_theta, unpack_theta
 
     layout = ctrl.mpc.layout
     blocks = unpack_theta(layout, params[:-6])
@@ -81,18 +85,14 @@ def variants(ctrl, params: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=6.0, help="IPOPT flight, s")
     ap.add_argument("--every", type=int, default=25, help="keep every n-th MPC problem")
     ap.add_argument("--knode", help="KNODE-32 model file (default: the shipped one)")
     ap.add_argument("--mpc", default="full_rti", help="RTI config: full_rti or full_sqp")
     ap.add_argument("--json", help="write the rows here")
-    args = ap.parse_args()
-
-    from groundstation.control.ipopt_backend import IpoptBackend
-    from groundstation.control.mpc import load_mpc_config
-    from groundstation.control.rti import RtiBackend
+    args = ap.parse_args(argv)
 
     ctrl, problems = capture(args.duration, args.every, args.knode)
     ocp = ctrl.mpc.ocp

@@ -10,7 +10,7 @@ L1 residual d̂, and the acceleration MPC with the 4-neuron KNODE and σ̂. Weig
 but shaped like a trained residual (accelerations only). The budget is lifted so that every
 solve is measured; the share of steps over the shipped config's budget is reported.
 
-    .venv/bin/python -m groundstation.bench.solver_fixed [--steps 60] [--ipopt-steps 30]
+    groundstation bench solver fixed [--steps 60] [--ipopt-steps 30]
         [--hidden 32]
 
 First use compiles the stage functions (about a minute for 32 neurons); later runs load
@@ -123,14 +123,14 @@ def summary(name, times, budget_s, u0s=None, u0_ref=None, u_range=None):
     return row
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=60, help="problems per fast back-end")
     ap.add_argument("--ipopt-steps", type=int, default=30, help="problems for IPOPT (slow)")
     ap.add_argument("--hidden", type=int, default=32, help="full-state KNODE hidden width")
     ap.add_argument("--qp", nargs="*", default=["daqp", "hpipm", "osqp", "qrqp"])
     ap.add_argument("--json", help="also write the rows to this file")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     rows = []
 
     # --- full-state KNODE + L1 ------------------------------------------------------------

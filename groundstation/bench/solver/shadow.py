@@ -1,10 +1,10 @@
 """How far each fast back-end's first input is from IPOPT's, at the states it flies through.
 
-    python -m groundstation.bench.solver_shadow [--backends rti,sqp] [--every 10] [--flights 8]
+    groundstation bench solver shadow [--backends rti,sqp] [--every 10] [--flights 8]
         [--jobs 2]
                                   [--json FILE]
 
-The flight RMSE ratio of ``groundstation.bench.solver_flights`` is what the goal names, but one
+The flight RMSE ratio of ``groundstation bench solver flights`` is what the goal names, but one
 flight's
 RMSE moves by ±20 % with a change of rounding. This bench asks the question behind it
 directly: every ``--every``-th control step of a flight flown by the fast back-end, an IPOPT
@@ -22,16 +22,16 @@ import json
 
 import numpy as np
 
-from groundstation.bench.solver_flights import SCENARIOS, TRAJECTORIES, fly_all, parse_backends
+from groundstation.bench.solver.flight import fly, mpc_for
+from groundstation.bench.solver.flights import SCENARIOS, TRAJECTORIES, fly_all, parse_backends
+from groundstation.control.controllers import build_controller
+from groundstation.experiments.knode_sim import load_sim_knode
 
 
 def shadow_flight(
     controller: str, backend: str, scenario: str, trajectory: str, duration_s: float, every: int
 ) -> dict:
     """One flight of ``backend`` with an IPOPT twin solving every ``every``-th step."""
-    from groundstation.bench.solver import fly, mpc_for
-    from groundstation.control.controllers import build_controller
-    from groundstation.experiments.knode_sim import load_sim_knode
 
     knode = load_sim_knode(None)
     ctrl = build_controller(controller, knode, mpc=mpc_for(backend), mpc_budget_s=60.0)
@@ -92,7 +92,7 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="l1_knode_mpc_int")
     ap.add_argument("--backends", default="rti,sqp", help="e.g. rti,sqp:rti_iterations=3")
@@ -101,7 +101,7 @@ def main() -> int:
     ap.add_argument("--flights", type=int, default=len(SCENARIOS) * len(TRAJECTORIES))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the rows and the summary here")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.every < 1 or args.flights < 1:
         raise SystemExit("--every and --flights must be at least 1")
     backends = parse_backends(args.backends)

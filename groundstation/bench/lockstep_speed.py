@@ -1,6 +1,6 @@
 """Lockstep speed of the SITL emulator: simulated seconds per wall-clock second.
 
-    python -m groundstation.bench.lockstep [--periods N] [--repeats R] [--json FILE]
+    groundstation bench lockstep [--periods N] [--repeats R] [--json FILE]
 
 Three cases, each the median (and range) of R runs of N control periods (10 ms each):
 
@@ -32,6 +32,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from firmware_sim.airframe import load_vehicle
+from firmware_sim.commander import OffboardSetpoint
+from firmware_sim.emulator import Emulator, EmulatorConfig, EmulatorCore
+from firmware_sim.firmware import load_firmware
+from firmware_sim.mocap import MocapParams
+from firmware_sim.vehicle import LinkParams
+from quadcommon.pose_cdr import decode_pose_stamped
+from quadcommon.state import hover_state
+from quadcommon.zenoh_wire import zenoh_loopback_config
 
 os.environ["MAVLINK20"] = "1"
 
@@ -66,11 +76,6 @@ def _cpu_s(pid: int | None = None) -> float:
 
 def in_process(periods: int) -> tuple[float, float]:
     """Speed-up of the bare core: hover at 1 m on a position + velocity setpoint."""
-    from firmware_sim.airframe import load_vehicle
-    from firmware_sim.commander import OffboardSetpoint
-    from firmware_sim.emulator import EmulatorCore
-    from firmware_sim.firmware import load_firmware
-    from quadcommon.state import hover_state
 
     core = EmulatorCore(load_vehicle("crazyflie_hil"), load_firmware("crazyflie"))
     core.reset(hover_state((0.0, 0.0, HOLD_Z_M)))
@@ -91,8 +96,6 @@ class LockstepClient:
     def __init__(self, mavlink_port: int, zenoh_endpoint: str) -> None:
         import zenoh
         from pymavlink import mavutil
-
-        from quadcommon.zenoh_wire import zenoh_loopback_config
 
         self.ml = mavutil.mavlink
         self.addr = ("127.0.0.1", mavlink_port)
@@ -146,7 +149,6 @@ class LockstepClient:
     def fly(self, periods: int, emulator_pid: int | None = None) -> tuple[float, float, float]:
         """Arm, OFFBOARD, hold 1 m for ``periods``; returns (speed-up, CPU ms per period of
         this process and, if given, the emulator process, final z in m)."""
-        from quadcommon.pose_cdr import decode_pose_stamped
 
         ml, mav = self.ml, self.mav
         arm = mav.command_long_encode(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -184,9 +186,6 @@ class LockstepClient:
 
 
 def _emulator_config(udp: int, endpoint: str):
-    from firmware_sim.emulator import EmulatorConfig
-    from firmware_sim.mocap import MocapParams
-    from firmware_sim.vehicle import LinkParams
 
     return EmulatorConfig(
         initial_position_m=(0.0, 0.0, HOLD_Z_M),
@@ -197,7 +196,6 @@ def _emulator_config(udp: int, endpoint: str):
 
 
 def wire_thread(periods: int) -> tuple[float, float]:
-    from firmware_sim.emulator import Emulator
 
     udp, endpoint = _free_port(socket.SOCK_DGRAM), f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     emu = Emulator(_emulator_config(udp, endpoint)).open()
