@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench replay-logs clean
+.PHONY: demo test lint bench replay-logs models flights clean
 
 $(STAMP): pyproject.toml setup.py
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed"'
@@ -36,6 +36,16 @@ bench: $(STAMP)
 # control behaviour means running this and committing tests/data/replay).
 replay-logs: $(STAMP)
 	$(PY) -m groundstation.experiments.testlogs tests/data/replay
+
+# Regenerate the shipped KNODE models from the training flights committed in the repository
+# (docs/learning.md). The station's model card is written beside it.
+models: $(STAMP)
+	nice -n 10 $(VENV)/bin/groundstation train --station gs_knode4 --out groundstation/data/knode4_gs.json
+
+# Re-fly the station model's collection flights (lockstep SITL in process, deterministic) into
+# groundstation/data/flights/ (docs/learning.md, "Ground-station model").
+flights: $(STAMP)
+	nice -n 10 $(VENV)/bin/groundstation collect --plan gs_flights --log-dir logs
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

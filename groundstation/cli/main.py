@@ -20,7 +20,7 @@ from firmware_sim.scenario import load_scenario
 from groundstation.bench import BENCHES, run_bench
 from groundstation.bench.options import positive_float
 from groundstation.cli import station_commands
-from groundstation.cli.station_commands import cmd_train_log
+from groundstation.cli.station_commands import cmd_train_station
 from groundstation.control.controllers import (
     build_controller,
     controller_names,
@@ -107,7 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument(
         "--sim", action="store_true", help="the simulation study's model (3 m circle data)"
     )
-    src.add_argument("--log", help="a recorded station run: the ground station's 9 -> 6 model")
+    src.add_argument(
+        "--station", metavar="CONFIG",
+        help="the ground station's 9 -> 6 model from the committed collection flights that "
+        "configs/learning/CONFIG.toml names (gs_knode4: the shipped model)",
+    )  # fmt: skip
+    src.add_argument(
+        "--log", nargs="+", metavar="RUN",
+        help="recorded station runs to train the 9 -> 6 model on (with --validation-log)",
+    )  # fmt: skip
+    train.add_argument("--validation-log", help="with --log: a different run to validate on")
     train.add_argument("--out", required=True, help="where to write the model")
     train.add_argument(
         "--training-config", default="gs_knode4", help="configs/learning (with --log)"
@@ -117,6 +126,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --log: train on the take-off too (default: the trajectory only)",
     )  # fmt: skip
     train.set_defaults(func=_cmd_train)
+
+    collect = sub.add_parser(
+        "collect",
+        help="fly the station model's collection flights (lockstep SITL in process, "
+        "dithered setpoint) and export their steps",
+    )
+    collect.add_argument("--plan", default="gs_flights", help="configs/learning plan")
+    collect.add_argument("--only", nargs="+", metavar="NAME", help="fly only these flights")
+    collect.add_argument(
+        "--out", default=None, help="directory of the .npz files (default: groundstation/data/flights)"
+    )
+    collect.add_argument("--log-dir", default="logs", help="where run directories are written")
+    collect.set_defaults(func=_station("cmd_collect"))
 
     study = sub.add_parser("study", help="the paper's experiments")
     study_sub = study.add_subparsers(dest="study", required=True)
@@ -248,8 +270,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    if args.log:
-        return cmd_train_log(args)
+    if args.log or args.station:
+        return cmd_train_station(args)
     model, report = train_sim_knode(args.out)
     print(report.table())
     eta = hover_thrust_N(model, (0.0, 0.0, 1.0))

@@ -34,11 +34,19 @@ from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_st
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
 from groundstation.station.station_config import load_station_config
-from groundstation.station.training import flight_data_from_steps, train_gs_knode
+from groundstation.station.collection import FLIGHTS_DIR, collect_plan, load_collection_plan, load_steps, run_steps
+from groundstation.station.training import load_station_model_config, train_gs_knode
 from quadcommon.config import ConfigError
 from quadcommon.logbook.run import open_run
 
-__all__ = ["cmd_demo", "cmd_fly", "cmd_replay", "cmd_study_sitl", "cmd_train_log"]
+__all__ = [
+    "cmd_collect",
+    "cmd_demo",
+    "cmd_fly",
+    "cmd_replay",
+    "cmd_study_sitl",
+    "cmd_train_station",
+]
 
 
 class _Fanout:
@@ -184,43 +192,72 @@ def cmd_demo(args) -> int:
     return 0 if summary.landed else 1
 
 
-def cmd_train_log(args) -> int:
-    """Train the ground station's KNODE from a recorded station run."""
-    reader = open_run(args.log)
-    steps = [r.data for r in reader.records.get(STEP_TOPIC, [])]
-    extra = reader.manifest.get("extra") or {}
-    period = float((extra.get("station_config") or {}).get("period_s", 0.01))
-    rows = [
-        s for s in steps if s["phase"] == "track" and s["controller"] is not None
-        and s["setpoint_mps2"] is not None
-    ]  # fmt: skip
-    if args.trajectory_only:
-        start = _track_start(extra)
-        rows = [s for s in rows if s["mission_t_s"] >= start]
-    if not rows:
-        raise ConfigError(f"{args.log}: no tracking steps to train on")
-    data = flight_data_from_steps(
-        [s["t_s"] for s in rows],
-        np.array([s["p_m"] for s in rows], dtype=float),
-        np.array([s["v_mps"] for s in rows], dtype=float),
-        np.array([s["setpoint_mps2"] for s in rows], dtype=float),
-        period,
+def cmd_collect(args) -> int:
+    """Fly the collection plan's flights and export their steps (:mod:`.collection`)."""
+
+    plan = load_collection_plan(args.plan)
+    if args.only:
+        names = {f.name for f in plan.flight}
+        unknown = sorted(set(args.only) - names)
+        if unknown:
+            raise ConfigError(f"plan {args.plan} has no flight {unknown}; it has {sorted(names)}")
+        chosen = tuple(f for f in plan.flight if f.name in args.only)
+        plan = dataclasses.replace(plan, flight=chosen)
+    out = Path(args.out) if args.out else FLIGHTS_DIR
+    for f in plan.flight:
+        print(f"{f.name}: {f.trajectory}, {f.duration_s:g} s, dither seed {f.seed}")
+    paths = collect_plan(
+        plan,
+        load_station_config("default"),
+        load_emulator_config("default"),
+        args.log_dir,
+        out,
+        command_line=sys.argv,
     )
-    model, report = train_gs_knode(
-        data,
-        args.training_config,
-        collection={"log": str(args.log), "run_id": Path(args.log).name, "samples": len(data)},
-    )
-    print(f"{len(data)} samples ({len(data) * period:.1f} s) from {args.log}")
-    print(report.table())
-    save_model(model, args.out)
-    print(f"wrote {args.out}")
+    for p in paths:
+        print(f"wrote {p} ({p.stat().st_size / 1e3:.0f} kB)")
     return 0
 
 
-def _track_start(extra: dict) -> float:
-    m = (extra.get("station_config") or {}).get("mission") or {}
-    return float(m.get("takeoff_s", 0.0)) + float(m.get("settle_s", 0.0))
+def cmd_train_station(args) -> int:
+    """Train the ground station's KNODE (``--station CONFIG``: the committed flights the
+    config names; ``--log RUN... --validation-log RUN``: recorded runs) and write its card."""
+    from groundstation.station.model_card import station_model_card
+
+    if args.station:
+        sm = load_station_model_config(args.station)
+        train_steps = [load_steps(name) for name in sm.train_flights]
+        val_steps = load_steps(sm.validation_flight)
+        config = args.station
+    else:
+        if not args.validation_log:
+            raise ConfigError("--log needs --validation-log: a different flight to validate on")
+        train_steps = [run_steps(r, args.trajectory_only) for r in args.log]
+        val_steps = run_steps(args.validation_log, args.trajectory_only)
+        config = args.training_config
+    collection = {"train": [s.meta for s in train_steps], "validation": val_steps.meta}
+    train = [s.flight_data() for s in train_steps]
+    validation = val_steps.flight_data()
+    def progress(epoch: int, loss: float, val_mps: float) -> None:
+        if epoch % 10 == 0:
+            print(f"epoch {epoch}: loss {loss:.4g}, validation 1 s v RMSE {val_mps:.4f} m/s",
+                  file=sys.stderr)  # fmt: skip
+
+    model, report, lag = train_gs_knode(
+        train, validation, config, collection=collection, progress=progress
+    )
+    for s, d in zip(train_steps, train, strict=True):
+        print(f"train      {s.meta.get('file') or s.meta['run_id']}: {len(d) * d.dt_s:.1f} s")
+    print(f"validation {val_steps.meta.get('file') or val_steps.meta['run_id']}")
+    print(report.table())
+    out = Path(args.out)
+    card = station_model_card(model, report, lag, validation)
+    model = dataclasses.replace(model, training={**model.training, "card": card.summary})
+    save_model(model, out)
+    card.write(out)
+    print(card.text())
+    print(f"wrote {out} and its card")
+    return 0
 
 
 def cmd_replay(args) -> int:

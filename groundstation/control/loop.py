@@ -15,9 +15,10 @@ At step k (docs/controllers.md):
 2. Int: the L1 module's own estimate (``mpc_d_hat``: ``G σ̂`` of eq. 10, or its filtered
    variant) becomes a parameter of the MPC's model (eq. 11);
 3. the MPC is solved from ``x(k)`` toward the reference (eq. 4);
-4. Direct: ``ū = u*_0 + u_L1`` (Algorithm 1, last line). The command is limited to what the
-   level can deliver, and that limited command is what the L1 predictor and the online
-   learner are told was applied.
+4. Direct: ``ū = u*_0 + u_L1`` (Algorithm 1, last line). A collection flight adds its
+   excitation here (docs/learning.md). The command is limited to what the level can
+   deliver, and that limited command is what the L1 predictor and the online learner are
+   told was applied.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ class ControlStep:
     """``"none"``, ``"shifted"`` or ``"hover"``: the fallback ladder's rung."""
     model_version: int = 0
     """Version of the learned weights in use (online learning increments it)."""
+    dither: np.ndarray | None = None
+    """Excitation added to the command before the limits (collection flights); None: none."""
 
 
 class L1Module(Protocol):
@@ -194,11 +197,17 @@ class Controller:
         self._l1_state = None if self.l1 is None else self.l1.uninitialized_state()
 
     def update(
-        self, t_s: float, x: np.ndarray, reference: Any, elapsed_s: float | None = None
+        self,
+        t_s: float,
+        x: np.ndarray,
+        reference: Any,
+        elapsed_s: float | None = None,
+        dither: np.ndarray | None = None,
     ) -> ControlStep:
         """One step from the measurement ``x`` toward ``reference`` (the level's kind: a
         trajectory at the full-state level, a horizon at the acceleration level);
-        ``elapsed_s`` since the previous step (default: the period)."""
+        ``elapsed_s`` since the previous step (default: the period); ``dither``: an
+        excitation in the level's input units added before the limits (None: none)."""
         level = self.level
         x = level.measurement(x)
         theta, version = self.weights.current()
@@ -214,7 +223,8 @@ class Controller:
                 d_hat = self.l1.mpc_d_hat(state, x)
         elapsed = self.period_s if elapsed_s is None else elapsed_s
         sol = level.solve(t_s, x, reference, theta, d_hat, elapsed)
-        u = level.limit(sol.u0 + u_l1)
+        u = sol.u0 + u_l1 if dither is None else sol.u0 + u_l1 + np.asarray(dither, float)
+        u = level.limit(u)
         self._u_applied = u
         self._u_baseline = u - u_l1  # u_b, the MPC's part of what was applied
         self.weights.observe(t_s, x, u)
@@ -229,6 +239,7 @@ class Controller:
             solver_status=sol.status,
             fallback=sol.fallback,
             model_version=version,
+            dither=None if dither is None else np.array(dither, dtype=float),
         )
 
     def close(self) -> None:

@@ -45,6 +45,7 @@ from groundstation.link.samples import ImuSample, PoseSample
 from groundstation.models.knode import load_model
 from groundstation.reference import load_trajectory, load_trajectory_config
 from groundstation.station.estimation import VelocityEstimator, world_acceleration
+from groundstation.station.excitation import Excitation
 from groundstation.station.mission import Mission, MissionTable
 from groundstation.station.station_config import StationConfig
 from groundstation.station.watchdog import MocapWatchdog
@@ -126,6 +127,7 @@ class StationCore:
         self._next_reference: tuple[float, tuple] | None = None
         self._mission_stamp_s: float | None = None  # the last tracked step's pose stamp
         self._pending: tuple | None = None  # decided, not yet finished (decide/finish)
+        self._excitation: Excitation | None = None  # built with the mission
         self.steps = 0
 
     # ---- helpers
@@ -191,6 +193,9 @@ class StationCore:
                     m.trajectory, tuple(pose.p_m), m.takeoff_s, m.settle_s, m.duration_s
                 )
                 self._table = MissionTable(self.mission, self.config.period_s)
+                self._excitation = Excitation(
+                    self.config.excitation, self.mission.track_start_s, self.mission.end_s
+                )
         stale = self.watchdog.stale(t)
         action = None
 
@@ -219,8 +224,13 @@ class StationCore:
                 self.phase = "done"
             else:
                 pr, vr, ar = self._reference(self.mission_t_s)
+                dither = None  # collection flights only, while tracking the trajectory
+                if self.phase == "track" and self._excitation.active:
+                    dither = self._excitation(self.mission_t_s)
                 x6 = np.concatenate([p, self._v])
-                cmd = self.controller.update(t, x6, AccelReference(pr, vr, ar), elapsed)
+                cmd = self.controller.update(
+                    t, x6, AccelReference(pr, vr, ar), elapsed, dither=dither
+                )
                 setpoint = cmd.u
                 p_ref, v_ref, a_ref = pr[0], vr[0], ar[0]
         if self.phase == "hold" and stale:

@@ -136,6 +136,8 @@ def step_to_json(rec: StepRecord, timing=None) -> dict[str, Any]:
             "fallback": cmd.fallback,
             "model_version": cmd.model_version,
         }
+        if cmd.dither is not None:  # collection flights only
+            out["controller"]["dither_mps2"] = cmd.dither
     return out
 
 

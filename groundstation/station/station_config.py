@@ -11,6 +11,7 @@ from pydantic import Field
 from pydantic.dataclasses import dataclass
 
 from quadcommon.config import STRICT, find_config, load_toml
+from groundstation.station.excitation import ExcitationConfig
 
 __all__ = ["DEFAULT_GS_MODEL", "StationConfig", "load_station_config"]
 
@@ -69,6 +70,8 @@ class StationConfig:
     mission: MissionConfig = dataclasses.field(default_factory=MissionConfig)
     estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     watchdog: WatchdogConfig = dataclasses.field(default_factory=WatchdogConfig)
+    excitation: ExcitationConfig = dataclasses.field(default_factory=ExcitationConfig)
+    """Dither on the setpoint for collection flights (:mod:`.excitation`; off by default)."""
     mocap_body: str = "cf1"
     zenoh: str = "tcp/127.0.0.1:7447"
     """The emulator's Zenoh endpoint (we connect)."""

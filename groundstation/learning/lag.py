@@ -1,0 +1,172 @@
+"""The vehicle's response to the acceleration setpoint: identification and the lag filter.
+
+The station sends a setpoint ``a_cmd`` every period ``T`` (held until the next one); the
+vehicle's acceleration follows it through the firmware (attitude loop, motor lag), so the
+velocity increment ``v_{k+1} − v_k`` is not caused by ``a_cmd(k)`` alone. Two descriptions
+are fitted to a recorded flight, per axis (docs/learning.md, "Ground-station model"):
+
+1. **FIR regression** (model-free): ``(v_{k+1} − v_k) / T = c + Σ_{j<n} h_j a_cmd(k−j)``,
+   least squares. ``Σ h_j`` is the static gain (the thrust-gain error: the firmware's mass
+   belief over the true mass), the shape of ``h`` says where the response is.
+2. **First-order lag plus pure delay**: ``a(t) = G ā(t)``, ``τ ǡ = a_cmd(t − D) − ā``. With
+   ``a_cmd`` held over each period, the mean of ``ā`` over ``[kT, (k+1)T)`` is exactly
+   ``Σ_j w_j(τ, D) a_cmd(k−j)`` (:func:`lag_weights`, unit sum); ``τ`` and ``D`` are found
+   on a grid, ``G`` and ``c`` by least squares at each grid point.
+
+:func:`lagged_input` applies the weights: the *applied* acceleration that pairs with each
+increment, used as the model's input in training (the MPC's input is then the acceleration
+the vehicle achieves, which it plans at 50 ms steps, longer than the lag).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = ["FirFit", "LagFit", "fit_fir", "fit_lag", "lag_weights", "lagged_input"]
+
+
+def _step_integral(t: np.ndarray, tau_s: float, delay_s: float) -> np.ndarray:
+    """``∫_0^t s`` of the unit step response ``s`` of the delayed first-order lag."""
+    r = np.maximum(np.asarray(t, float) - delay_s, 0.0)
+    if tau_s <= 0.0:
+        return r
+    return r - tau_s * (1.0 - np.exp(-r / tau_s))
+
+
+def lag_weights(tau_s: float, delay_s: float, period_s: float, n_taps: int | None = None):
+    """``w_j``: the mean of the lag's output over a period ``j`` periods after a unit input
+    held for one period (``j = 0, …, n_taps − 1``); they sum to one (the tail beyond
+    ``n_taps`` is folded into the last tap). Default length: the delay plus ten τ."""
+    if tau_s < 0 or delay_s < 0 or period_s <= 0:
+        raise ValueError(f"need tau_s, delay_s >= 0 and period_s > 0, got {tau_s, delay_s}")
+    if n_taps is None:
+        n_taps = int(math.ceil((delay_s + 10.0 * tau_s) / period_s)) + 2
+    edges = period_s * np.arange(n_taps + 1)
+    m = np.diff(_step_integral(edges, tau_s, delay_s)) / period_s  # step response means
+    w = np.diff(np.concatenate([[0.0], m]))
+    w[-1] += 1.0 - w.sum()
+    return w
+
+
+def lagged_input(a_cmd: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``Σ_j w_j a_cmd(k−j)`` for every k (K, m); the first ``len(w) − 1`` rows use the first
+    setpoint for the missing history (drop them where it matters)."""
+    a = np.asarray(a_cmd, dtype=float)
+    n = len(weights)
+    padded = np.concatenate([np.repeat(a[:1], n - 1, axis=0), a])
+    out = np.zeros_like(a)
+    for j, w in enumerate(weights):
+        out += w * padded[n - 1 - j : n - 1 - j + len(a)]
+    return out
+
+
+def _rate(v: np.ndarray, period_s: float) -> np.ndarray:
+    return np.diff(np.asarray(v, float), axis=0) / period_s
+
+
+@dataclass(frozen=True)
+class FirFit:
+    """Per-axis FIR regression of the measured v̇ on the setpoints (module docstring, 1)."""
+
+    taps: list[list[float]]
+    """``h_j`` per axis (x, y, z), 1 (m/s² per m/s²), j = 0 … n − 1."""
+    intercept_mps2: list[float]
+    r2: list[float]
+    """Coefficient of determination per axis."""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _lagged_columns(a: np.ndarray, n: int) -> np.ndarray:
+    """``[a(k), a(k−1), …, a(k−n+1)]`` for k = n−1 … K−1 (one axis)."""
+    return np.column_stack([a[n - 1 - j : len(a) - j] for j in range(n)])
+
+
+def fit_fir(v_mps: np.ndarray, a_cmd: np.ndarray, period_s: float, n_taps: int = 5) -> FirFit:
+    """Least squares ``v̇_k = c + Σ h_j a_cmd(k−j)`` per axis on one contiguous flight."""
+    vdot = _rate(v_mps, period_s)  # row k: over [k, k+1]
+    a = np.asarray(a_cmd, float)[:-1]
+    taps, icpt, r2 = [], [], []
+    for i in range(a.shape[1]):
+        X = _lagged_columns(a[:, i], n_taps)
+        y = vdot[n_taps - 1 :, i]
+        A = np.column_stack([X, np.ones(len(y))])
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        res = y - A @ coef
+        taps.append([float(c) for c in coef[:-1]])
+        icpt.append(float(coef[-1]))
+        r2.append(float(1.0 - res.var() / y.var()))
+    return FirFit(taps, icpt, r2)
+
+
+@dataclass(frozen=True)
+class LagFit:
+    """First-order lag plus delay per axis group (module docstring, 2)."""
+
+    tau_s: float
+    delay_s: float
+    gain: float
+    """Static gain G (v̇ per unit setpoint)."""
+    intercept_mps2: float
+    rms_residual_mps2: float
+    """RMS of the fit's residual in v̇."""
+    r2: float
+    axes: tuple[int, ...]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def fit_lag(
+    v_mps: np.ndarray | list[np.ndarray],
+    a_cmd: np.ndarray | list[np.ndarray],
+    period_s: float,
+    axes: tuple[int, ...],
+    tau_grid_s: np.ndarray | None = None,
+    delay_grid_s: np.ndarray | None = None,
+) -> LagFit:
+    """Fit ``τ, D`` (grid) and ``G, c`` (least squares) over ``axes`` pooled, on one or more
+    contiguous flights (each a (K, 3) velocity and setpoint array)."""
+    vs = v_mps if isinstance(v_mps, list) else [v_mps]
+    As = a_cmd if isinstance(a_cmd, list) else [a_cmd]
+    taus = np.arange(0.0, 0.2001, 0.004) if tau_grid_s is None else np.asarray(tau_grid_s)
+    delays = np.arange(0.0, 0.0601, 0.002) if delay_grid_s is None else np.asarray(delay_grid_s)
+    n_max = int(math.ceil((delays.max() + 10.0 * taus.max()) / period_s)) + 2
+    best = None
+    for tau in taus:
+        for delay in delays:
+            w = lag_weights(float(tau), float(delay), period_s)
+            if len(w) > n_max:
+                w = lag_weights(float(tau), float(delay), period_s, n_max)
+            xs, ys, groups = [], [], []
+            for v, a in zip(vs, As, strict=True):
+                vdot = _rate(v, period_s)
+                lag = lagged_input(np.asarray(a, float)[:-1], w)
+                for i in axes:
+                    xs.append(lag[n_max:, i])
+                    ys.append(vdot[n_max:, i])
+                    groups.append(np.full(len(ys[-1]), i))
+            x, y = np.concatenate(xs), np.concatenate(ys)
+            g = np.concatenate(groups)
+            # One gain for the group, one intercept per axis (gravity sits in z's).
+            onehot = np.column_stack([(g == i).astype(float) for i in axes])
+            A = np.column_stack([x, onehot])
+            coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+            sse = float(np.sum((y - A @ coef) ** 2))
+            if best is None or sse < best[0]:
+                best = (sse, float(tau), float(delay), coef, y)
+    sse, tau, delay, coef, y = best
+    rms = math.sqrt(sse / len(y))
+    return LagFit(
+        tau_s=tau,
+        delay_s=delay,
+        gain=float(coef[0]),
+        intercept_mps2=float(np.mean(coef[1:])),
+        rms_residual_mps2=rms,
+        r2=float(1.0 - sse / np.sum((y - y.mean()) ** 2)),
+        axes=tuple(axes),
+    )
