@@ -149,8 +149,7 @@ def test_fit_lag_and_fir_recover_a_known_response():
     w = lag_weights(tau, delay, T)
     vdot = gain * lagged_input(a, w) + c
     v = np.concatenate([np.zeros((1, 3)), np.cumsum(vdot * T, axis=0)])[:-1]
-    grid = np.arange(0.0, 0.061, 0.002)
-    fit = fit_lag(v, a, T, (0, 1, 2), tau_grid_s=grid, delay_grid_s=grid[:16])
+    fit = fit_lag(v, a, T, (0, 1, 2), tau_max_s=0.1, delay_max_s=0.04)
     assert fit.tau_s == pytest.approx(tau, abs=0.0021)
     assert fit.delay_s == pytest.approx(delay, abs=0.0021)
     assert fit.gain == pytest.approx(gain, rel=1e-3) and fit.intercept_mps2 == pytest.approx(c)

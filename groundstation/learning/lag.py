@@ -11,7 +11,7 @@ are fitted to a recorded flight, per axis (docs/learning.md, "Ground-station mod
 2. **First-order lag plus pure delay**: ``a(t) = G ā(t)``, ``τ ǡ = a_cmd(t − D) − ā``. With
    ``a_cmd`` held over each period, the mean of ``ā`` over ``[kT, (k+1)T)`` is exactly
    ``Σ_j w_j(τ, D) a_cmd(k−j)`` (:func:`lag_weights`, unit sum); ``τ`` and ``D`` are found
-   on a grid, ``G`` and ``c`` by least squares at each grid point.
+   on a grid (coarse, then fine), ``G`` and ``c`` by least squares at each grid point.
 
 :func:`lagged_input` applies the weights: the *applied* acceleration that pairs with each
 increment, used as the model's input in training (the MPC's input is then the acceleration
@@ -121,52 +121,70 @@ class LagFit:
         return asdict(self)
 
 
+def _lag_sse(vs, As, period_s, axes, tau, delay, n_skip):
+    """Least-squares G (shared) and c (per axis) at one (τ, D); returns (sse, coef, n)."""
+    w = lag_weights(float(tau), float(delay), period_s)
+    if len(w) > n_skip:
+        w = lag_weights(float(tau), float(delay), period_s, n_skip)
+    xs, ys, groups = [], [], []
+    for v, a in zip(vs, As, strict=True):
+        vdot = _rate(v, period_s)
+        lag = lagged_input(np.asarray(a, float)[:-1], w)
+        for i in axes:
+            xs.append(lag[n_skip:, i])
+            ys.append(vdot[n_skip:, i])
+            groups.append(np.full(len(ys[-1]), i))
+    x, y, g = np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
+    # One gain for the group, one intercept per axis (gravity sits in z's).
+    A = np.column_stack([x] + [(g == i).astype(float) for i in axes])
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    return float(np.sum((y - A @ coef) ** 2)), coef, y
+
+
 def fit_lag(
     v_mps: np.ndarray | list[np.ndarray],
     a_cmd: np.ndarray | list[np.ndarray],
     period_s: float,
     axes: tuple[int, ...],
-    tau_grid_s: np.ndarray | None = None,
-    delay_grid_s: np.ndarray | None = None,
+    tau_max_s: float = 0.2,
+    delay_max_s: float = 0.06,
+    resolution_s: float = 0.002,
 ) -> LagFit:
-    """Fit ``τ, D`` (grid) and ``G, c`` (least squares) over ``axes`` pooled, on one or more
-    contiguous flights (each a (K, 3) velocity and setpoint array)."""
+    """Fit ``τ ∈ [0, tau_max_s]``, ``D ∈ [0, delay_max_s]`` (grid search to
+    ``resolution_s``: a coarse grid five times wider, then the fine one around its best) and
+    ``G, c`` (least squares) over ``axes`` pooled, on one or more contiguous flights (each a
+    (K, 3) velocity and setpoint array). The first samples (the longest lag's history) are
+    left out of every fit alike."""
     vs = v_mps if isinstance(v_mps, list) else [v_mps]
     As = a_cmd if isinstance(a_cmd, list) else [a_cmd]
-    taus = np.arange(0.0, 0.2001, 0.004) if tau_grid_s is None else np.asarray(tau_grid_s)
-    delays = np.arange(0.0, 0.0601, 0.002) if delay_grid_s is None else np.asarray(delay_grid_s)
-    n_max = int(math.ceil((delays.max() + 10.0 * taus.max()) / period_s)) + 2
+    n_skip = int(math.ceil((delay_max_s + 10.0 * tau_max_s) / period_s)) + 2
+    coarse = 5.0 * resolution_s
+
+    def grid(hi: float, step: float, lo: float = 0.0) -> np.ndarray:
+        return np.clip(np.arange(lo, hi + 0.5 * step, step), 0.0, None)
+
     best = None
-    for tau in taus:
-        for delay in delays:
-            w = lag_weights(float(tau), float(delay), period_s)
-            if len(w) > n_max:
-                w = lag_weights(float(tau), float(delay), period_s, n_max)
-            xs, ys, groups = [], [], []
-            for v, a in zip(vs, As, strict=True):
-                vdot = _rate(v, period_s)
-                lag = lagged_input(np.asarray(a, float)[:-1], w)
-                for i in axes:
-                    xs.append(lag[n_max:, i])
-                    ys.append(vdot[n_max:, i])
-                    groups.append(np.full(len(ys[-1]), i))
-            x, y = np.concatenate(xs), np.concatenate(ys)
-            g = np.concatenate(groups)
-            # One gain for the group, one intercept per axis (gravity sits in z's).
-            onehot = np.column_stack([(g == i).astype(float) for i in axes])
-            A = np.column_stack([x, onehot])
-            coef, *_ = np.linalg.lstsq(A, y, rcond=None)
-            sse = float(np.sum((y - A @ coef) ** 2))
-            if best is None or sse < best[0]:
+    for taus, delays in [(grid(tau_max_s, coarse), grid(delay_max_s, coarse))]:
+        for tau in taus:
+            for delay in delays:
+                sse, coef, y = _lag_sse(vs, As, period_s, axes, tau, delay, n_skip)
+                if best is None or sse < best[0]:
+                    best = (sse, float(tau), float(delay), coef, y)
+    t0, d0 = best[1], best[2]
+    fine_t = grid(min(t0 + coarse, tau_max_s), resolution_s, max(t0 - coarse, 0.0))
+    fine_d = grid(min(d0 + coarse, delay_max_s), resolution_s, max(d0 - coarse, 0.0))
+    for tau in fine_t:
+        for delay in fine_d:
+            sse, coef, y = _lag_sse(vs, As, period_s, axes, tau, delay, n_skip)
+            if sse < best[0]:
                 best = (sse, float(tau), float(delay), coef, y)
     sse, tau, delay, coef, y = best
-    rms = math.sqrt(sse / len(y))
     return LagFit(
-        tau_s=tau,
-        delay_s=delay,
+        tau_s=round(tau, 6),
+        delay_s=round(delay, 6),
         gain=float(coef[0]),
         intercept_mps2=float(np.mean(coef[1:])),
-        rms_residual_mps2=rms,
+        rms_residual_mps2=math.sqrt(sse / len(y)),
         r2=float(1.0 - sse / np.sum((y - y.mean()) ** 2)),
         axes=tuple(axes),
     )
