@@ -71,9 +71,10 @@ def test_a_log_without_fingerprint_is_foreign(tmp_path, capsys):
     assert gs_main(["replay", str(run), "--check"]) == 0
     out = capsys.readouterr().out
     assert "standard: float32" in out and "records no compute fingerprint" in out
-    # The KNODE flight's controller amplifies rounding (a 1e-12 change of the inputs grows
-    # beyond float32 in about 100 steps), so only the steps before that are compared.
-    assert "compared steps 0-" in out
+    # Where a controller amplifies rounding beyond float32 (the previous station model did
+    # within about 100 steps), only the steps before that are compared; the lag-paired model
+    # (docs/learning.md) keeps the whole flight within float32.
+    assert "compared steps 0-" in out or "compared all 302" in out
 
 
 def test_float32_tolerance_is_half_an_ulp_around_each_value_with_a_floor():

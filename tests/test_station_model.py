@@ -10,15 +10,17 @@ import pytest
 import torch
 
 from firmware_sim.config import ConfigError, parse_config
-from groundstation.control.l1 import L1Translational, L1TranslationalState, load_l1_config
+from groundstation.control.controllers import build_controller
+from groundstation.control.levels import AccelReference
+from groundstation.control.limits import limit_acceleration
 from groundstation.learning.lag import fit_fir, fit_lag, lag_weights, lagged_input
+from groundstation.learning.model_card import load_card
 from groundstation.learning.train import TrainingConfig, knode_rhs
 from groundstation.models.knode import double_integrator_xdot, load_model
 from groundstation.station.collection import load_steps
 from groundstation.station.config import DEFAULT_GS_MODEL
 from groundstation.station.excitation import Excitation, ExcitationConfig
-from groundstation.station.limits import limit_acceleration
-from groundstation.station.model_card import SLOPE_BOUND, physics_slices
+from groundstation.station.model_card import HOVER_TOLERANCE_MPS2, SLOPE_BOUND, physics_slices
 from groundstation.station.training import (
     LagModel,
     lagged_flight,
@@ -63,51 +65,37 @@ def test_excitation_amplitudes_are_bounded_by_the_tilt_limit():
         parse_config({"kind": "aprbs", "amplitude_mps2": [0.1, 0.1, 3.0]}, ExcitationConfig, "t")
 
 
-@dataclasses.dataclass
-class _Solution:
-    u0: np.ndarray
-    x_traj: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((21, 6)))
-    solve_time_s: float = 0.0
-    status: str = "ok"
-    fallback: str = "none"
-
-
-class _FixedMpc:
-    """Stands in for the MPC: always plans the same first input."""
-
-    def __init__(self, u0, config) -> None:
-        self.u0, self.config = np.asarray(u0, float), config
-
-    def solve(self, *args, **kwargs) -> _Solution:
-        return _Solution(self.u0.copy())
-
-    def reset(self) -> None:
-        pass
-
-
 def test_the_dither_is_sent_within_the_limits_and_l1_is_told_the_sent_value():
-    from groundstation.control.accel_mpc import AccelMpcConfig
-    from groundstation.control.controllers import load_controller_config
-    from groundstation.station.controllers import AccelController
+    ctrl = build_controller(
+        "l1_mpc", None, level="acceleration", mpc="accel_ipopt", l1_config="gs_translational",
+        period_s=0.01, mpc_budget_s=10.0,
+    )  # fmt: skip
+    told = []
+    real_step = ctrl.l1.step
 
-    mpc_cfg = AccelMpcConfig(accel_max_mps2=5.0)
-    l1 = L1Translational(load_l1_config("gs_translational"), 0.01, None)
-    ctrl = AccelController(
-        load_controller_config("l1_mpc"), _FixedMpc([0.2, -0.1, 0.5], mpc_cfg), l1, None
-    )
-    ref = (np.zeros((21, 3)), np.zeros((21, 3)), np.zeros((20, 3)))
+    def spy(state, x, u_applied):
+        told.append(np.array(u_applied))
+        return real_step(state, x, u_applied)
+
+    ctrl.level.l1.step = spy
+    p = np.tile([0.0, 0.0, 1.0], (21, 1))
+    ref = AccelReference(p, np.zeros((21, 3)), np.zeros((20, 3)))
     x6 = np.array([0.0, 0, 1, 0, 0, 0])
-    for dither in ([0.3, 0.2, -1.0], [4.0, 0.0, 3.0]):  # the second hits the magnitude limit
-        cmd = ctrl.update(0.0, x6, *ref, 0.01, dither_mps2=np.array(dither))
-        expected = limit_acceleration(
-            cmd.mpc_u0_mps2 + cmd.u_l1_mps2 + dither, 5.0, mpc_cfg.tilt_max_rad, 9.81
+    c = ctrl.mpc.config
+    sent = []
+    for dither in ([0.3, 0.2, -1.0], [4.0, 0.0, 3.0], [0.0, 0.0, 0.0]):  # 2nd: magnitude limit
+        step = ctrl.update(0.0, x6, ref, 0.01, dither=np.array(dither))
+        want = limit_acceleration(
+            step.mpc_u0 + step.u_l1 + dither, c.accel_max_mps2, c.tilt_max_rad, c.gravity_mps2
         )
-        np.testing.assert_allclose(cmd.accel_mps2, expected, rtol=0, atol=1e-15)
-        np.testing.assert_array_equal(cmd.dither_mps2, dither)
-        # What L1 propagates its predictor with next step is the setpoint sent.
-        np.testing.assert_array_equal(ctrl._a_applied, cmd.accel_mps2)
-    assert np.linalg.norm(cmd.accel_mps2) <= 5.0 + 1e-12
-    assert isinstance(ctrl._l1_state, L1TranslationalState)
+        np.testing.assert_allclose(step.u, want, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(step.dither, dither)
+        sent.append(step.u)
+    assert np.linalg.norm(sent[1]) <= c.accel_max_mps2 + 1e-12
+    # The L1 predictor is propagated with the setpoint sent the step before, dither included.
+    np.testing.assert_array_equal(told[1], sent[0])
+    np.testing.assert_array_equal(told[2], sent[1])
+    assert ctrl.update(0.0, x6, ref, 0.01).dither is None
 
 
 # ---- lag ---------------------------------------------------------------------------------------
@@ -167,11 +155,12 @@ def shipped():
 
 def test_shipped_station_model_has_the_physical_slope(shipped):
     """Along the 1 m circle at hover and at 0.4 m/s, |∂d_z/∂a_z| ≤ 0.5 for a_z in ±1.5."""
-    phys = physics_slices(shipped, n_phase=8, n_a=61)
+    phys = physics_slices(shipped, n_phase=8, n_a=61)  # recomputed, not read from the card
     assert phys["max_abs_slope"] <= SLOPE_BOUND
     for body in phys["speeds"].values():
         # d_z(a_z = 0) is the mass residual, (32/34 − 1) g = −0.58 m/s², to within 0.15.
-        assert body["d_z_at_a_z_0_mps2"] == pytest.approx(phys["physics_d_z_at_hover_mps2"], abs=0.15)
+        truth = phys["physics_d_z_at_a_z_0_mps2"]
+        assert body["d_z_at_a_z_0_mps2"] == pytest.approx(truth, abs=HOVER_TOLERANCE_MPS2)
     # The position columns and the kinematic rows are structurally zero.
     net = shipped.residual()
     assert torch.all(net.W1[:, 0:3] == 0) and torch.all(net.W2[0:3] == 0)
@@ -189,9 +178,9 @@ def test_shipped_station_model_predicts_the_validation_flight(shipped):
     lag = LagModel.from_dict(training["lag"])
     val_l = lagged_flight(val, lag)
     val_raw = val.slice(len(val) - len(val_l), len(val))
-    cfg = TrainingConfig(**training["config"])
+    cfg = parse_config(training["config"], TrainingConfig, "the model's training record")
     assert cfg.hidden == 4
-    n = round(sm.horizon_s / val.dt_s)
+    n = round(cfg.eval_horizon_s / val.dt_s)
     starts = np.arange(0, len(val_raw) - n, 10)
     idx = starts[:, None] + np.arange(n)[None, :]
     x0 = torch.tensor(val_raw.x[starts])
@@ -204,6 +193,8 @@ def test_shipped_station_model_predicts_the_validation_flight(shipped):
         nominal = rk4_rollout(double_integrator_xdot, x0, u, dt).numpy()
     rmse = lambda p: float(np.sqrt(np.mean((p[..., 3:6] - truth) ** 2)))  # noqa: E731
     assert rmse(knode) <= 0.5 * rmse(nominal)
-    assert training["card"]["validation_1s"]["ratio"] == pytest.approx(
-        rmse(knode) / rmse(nominal), rel=0.05
-    )
+    card = load_card(DEFAULT_GS_MODEL)
+    assert card["passed"]
+    v = card["prediction"]["validation"]
+    card_ratio = v["knode"]["multi_step"]["v"] / v["nominal"]["multi_step"]["v"]
+    assert card_ratio == pytest.approx(rmse(knode) / rmse(nominal), rel=0.1)

@@ -252,6 +252,13 @@ def test_ground_station_accel_model_learns_its_residual():
     torch.set_num_threads(1)
     config = load_training_config("gs_knode4")
     assert config.layout() == layout_for("accel", 4)
+    # The generic trainer on the accel kind, with the one-step settings this test was written
+    # for (the shipped station model is trained by groundstation.station.training).
+    config = dataclasses.replace(
+        config, epochs=100, batch_size=128, window_steps=1, window_stride=1,
+        weight_decay=1e-4, weight_decay_mode="l2", lr_final_fraction=0.05,
+        input_scale={}, output_scale={}, patience=None, std_floor=1e-2,
+    )  # fmt: skip
     data = _accel_flight(25.0, 100.0, seed=1)
     model, report = train_knode(data, double_integrator_xdot, config, config.layout())
     assert model.model_kind == "accel" and model.nominal == {"kind": "double_integrator"}

@@ -135,7 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--plan", default="gs_flights", help="configs/learning plan")
     collect.add_argument("--only", nargs="+", metavar="NAME", help="fly only these flights")
     collect.add_argument(
-        "--out", default=None, help="directory of the .npz files (default: groundstation/data/flights)"
+        "--out",
+        default=None,
+        help="directory of the .npz files (default: groundstation/data/flights)",
     )
     collect.add_argument("--log-dir", default="logs", help="where run directories are written")
     collect.set_defaults(func=_station("cmd_collect"))

@@ -34,7 +34,15 @@ from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_st
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
 from groundstation.station.station_config import load_station_config
-from groundstation.station.collection import FLIGHTS_DIR, collect_plan, load_collection_plan, load_steps, run_steps
+from groundstation.learning.model_card import card_summary
+from groundstation.station.collection import (
+    FLIGHTS_DIR,
+    collect_plan,
+    load_collection_plan,
+    load_steps,
+    run_steps,
+)
+from groundstation.station.model_card import write_station_card
 from groundstation.station.training import load_station_model_config, train_gs_knode
 from quadcommon.config import ConfigError
 from quadcommon.logbook.run import open_run
@@ -222,7 +230,6 @@ def cmd_collect(args) -> int:
 def cmd_train_station(args) -> int:
     """Train the ground station's KNODE (``--station CONFIG``: the committed flights the
     config names; ``--log RUN... --validation-log RUN``: recorded runs) and write its card."""
-    from groundstation.station.model_card import station_model_card
 
     if args.station:
         sm = load_station_model_config(args.station)
@@ -238,8 +245,9 @@ def cmd_train_station(args) -> int:
     collection = {"train": [s.meta for s in train_steps], "validation": val_steps.meta}
     train = [s.flight_data() for s in train_steps]
     validation = val_steps.flight_data()
+
     def progress(epoch: int, loss: float, val_mps: float) -> None:
-        if epoch % 10 == 0:
+        if epoch % 5 == 0:
             print(f"epoch {epoch}: loss {loss:.4g}, validation 1 s v RMSE {val_mps:.4f} m/s",
                   file=sys.stderr)  # fmt: skip
 
@@ -251,12 +259,12 @@ def cmd_train_station(args) -> int:
     print(f"validation {val_steps.meta.get('file') or val_steps.meta['run_id']}")
     print(report.table())
     out = Path(args.out)
-    card = station_model_card(model, report, lag, validation)
-    model = dataclasses.replace(model, training={**model.training, "card": card.summary})
     save_model(model, out)
-    card.write(out)
-    print(card.text())
-    print(f"wrote {out} and its card")
+    print(f"wrote {out}")
+    doc = write_station_card(
+        out, model, lag, validation, train=train, command="groundstation " + " ".join(sys.argv[1:])
+    )
+    print(card_summary(doc))
     return 0
 
 

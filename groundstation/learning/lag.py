@@ -43,7 +43,7 @@ def lag_weights(tau_s: float, delay_s: float, period_s: float, n_taps: int | Non
     if tau_s < 0 or delay_s < 0 or period_s <= 0:
         raise ValueError(f"need tau_s, delay_s >= 0 and period_s > 0, got {tau_s, delay_s}")
     if n_taps is None:
-        n_taps = int(math.ceil((delay_s + 10.0 * tau_s) / period_s)) + 2
+        n_taps = math.ceil((delay_s + 10.0 * tau_s) / period_s) + 2
     edges = period_s * np.arange(n_taps + 1)
     m = np.diff(_step_integral(edges, tau_s, delay_s)) / period_s  # step response means
     w = np.diff(np.concatenate([[0.0], m]))
@@ -157,7 +157,7 @@ def fit_lag(
     left out of every fit alike."""
     vs = v_mps if isinstance(v_mps, list) else [v_mps]
     As = a_cmd if isinstance(a_cmd, list) else [a_cmd]
-    n_skip = int(math.ceil((delay_max_s + 10.0 * tau_max_s) / period_s)) + 2
+    n_skip = math.ceil((delay_max_s + 10.0 * tau_max_s) / period_s) + 2
     coarse = 5.0 * resolution_s
 
     def grid(hi: float, step: float, lo: float = 0.0) -> np.ndarray:

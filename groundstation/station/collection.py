@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
@@ -30,8 +29,8 @@ from firmware_sim.emulator import EmulatorConfig
 from groundstation.learning.dataset import FlightData
 from groundstation.logbook.run import make_run_id, open_run
 from groundstation.station.config import StationConfig
-from groundstation.station.excitation import ExcitationConfig
 from groundstation.station.core import build_station_core
+from groundstation.station.excitation import ExcitationConfig
 from groundstation.station.inproc import fly_in_process
 from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
 from groundstation.station.training import flight_data_from_steps
@@ -43,8 +42,8 @@ __all__ = [
     "StationSteps",
     "collect_flight",
     "collect_plan",
-    "load_collection_plan",
     "export_steps",
+    "load_collection_plan",
     "load_steps",
     "run_steps",
 ]

@@ -87,7 +87,7 @@ class Excitation:
             return
         rng = np.random.default_rng(config.seed)
         span = max(self.end_s - self.start_s, 0.0)
-        n = int(math.ceil(span / config.hold_min_s)) + 1  # enough holds to cover the span
+        n = math.ceil(span / config.hold_min_s) + 1  # enough holds to cover the span
         for amplitude in config.amplitude_mps2:
             holds = rng.uniform(config.hold_min_s, config.hold_max_s, n)
             self._switch_s.append(self.start_s + np.concatenate([[0.0], np.cumsum(holds)]))

@@ -1,51 +1,70 @@
-"""The station model's card: validation and physics checks, written beside the model.
+"""The station model's card: its checks, through the generic card writer (docs/learning.md).
 
-``<model>.card.json`` (the summary, also stored in the model file's training record) and
-``<model>.card.png`` (prediction against measurement on the validation flight, and slices
-of the vertical residual). The checks (docs/learning.md, "Ground-station model"):
+The card (``<model>.card.json``, ``.card.md``, ``.card.png``, written by
+:mod:`groundstation.learning.model_card`) is computed from the model file and the flights
+alone, so it can be checked again without training:
 
 - **Held-out 1 s prediction.** Open-loop rollouts of 1 s (the MPC's horizon) on the
-  validation flight, a different flight from the training ones: the KNODE's velocity RMSE
-  beside the nominal double integrator's (both with the setpoint as the MPC feeds it, and
-  the KNODE also with the lagged setpoint it was trained with).
+  validation flight, a different flight from the training ones, fed the setpoints as the MPC
+  feeds its model: the KNODE's RMSE beside the nominal double integrator's, per group
+  (p, v); each ratio at most 0.5.
 - **Physics of the vertical residual.** The emulator's firmware believes 32 g, the vehicle
-  weighs 34 g, so ``v̇ = (m_fw/m_true)(a + g e3) − g e3`` and ``d_v = (m_fw/m_true − 1)
-  (a + g e3)``: slope ``∂d_z/∂a_z = −0.059``, ``d_z(a_z = 0) = −0.58 m/s²``. The check is the
+  weighs 34 g, so ``v̇ = (m_fw/m_true)(a + g e3) − g e3``, i.e. ``d_v = (m_fw/m_true − 1)
+  (a + g e3)``: slope ``∂d_z/∂a_z = −0.059``, ``d_z(a_z = 0) = −0.58 m/s²``. Checked: the
   largest ``|∂d_z/∂a_z|`` over ``a_z ∈ [−1.5, 1.5] m/s²`` at points along the 1 m circle, at
-  hover and at 0.4 m/s (bound 0.5).
+  hover and at 0.4 m/s (at most 0.5), and ``d_z`` there at ``a_z = 0`` (within 0.15 of the
+  truth).
 """
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
+from firmware_sim.config import parse_config
 from firmware_sim.state import GRAVITY_MPS2
 from groundstation.learning.dataset import FlightData
-from groundstation.learning.train import SOLVERS, TrainingConfig, knode_rhs, rollout
+from groundstation.learning.model_card import (
+    Check,
+    ResidualSlice,
+    card_document,
+    card_paths,
+    heldout_checks,
+    plot_card,
+    write_card,
+)
+from groundstation.learning.train import (
+    SOLVERS,
+    STATE_GROUPS,
+    TrainingConfig,
+    TrainingReport,
+    evaluate,
+    horizon_samples,
+    knode_rhs,
+)
 from groundstation.models.knode import KnodeModel, NumpyResidual, double_integrator_xdot
-from groundstation.station.training import LagModel, StationTrainingReport, lagged_flight
+from groundstation.station.training import LagModel, lagged_flight
 
 __all__ = [
     "FIRMWARE_MASS_KG",
     "SLOPE_BOUND",
     "TRUE_MASS_KG",
-    "StationModelCard",
     "physics_slices",
-    "station_model_card",
+    "station_card_document",
+    "write_station_card",
 ]
 
 FIRMWARE_MASS_KG, TRUE_MASS_KG = 0.032, 0.034
 """configs/firmware/crazyflie.toml and configs/vehicles/crazyflie_hil.toml."""
 SLOPE_BOUND = 0.5
 """Largest allowed |∂d_z/∂a_z| (the physics: |m_fw/m_true − 1| = 0.059)."""
+HOVER_TOLERANCE_MPS2 = 0.15
+"""Allowed distance of d_z(a_z = 0) from the mass residual (m_fw/m_true − 1) g."""
 A_Z_RANGE_MPS2 = (-1.5, 1.5)
+SPEEDS_MPS = (0.0, 0.4)
 
 
 def _circle_points(speed_mps: float, n_phase: int, radius_m: float = 1.0, height_m: float = 1.0):
@@ -59,205 +78,183 @@ def _circle_points(speed_mps: float, n_phase: int, radius_m: float = 1.0, height
 
 
 def physics_slices(
-    model: KnodeModel,
-    speeds_mps: tuple[float, ...] = (0.0, 0.4),
-    n_phase: int = 12,
-    n_a: int = 121,
-    h_mps2: float = 1e-4,
+    model: KnodeModel, n_phase: int = 12, n_a: int = 121, h_mps2: float = 1e-4
 ) -> dict[str, Any]:
-    """``d_z(a_z)`` and ``∂d_z/∂a_z`` (central differences) on the grid of the module
-    docstring; the largest |slope| per speed and overall."""
+    """``∂d_z/∂a_z`` (central differences) and ``d_z(a_z = 0)`` on the grid of the module
+    docstring, per speed, with the largest |slope| overall."""
     res = NumpyResidual(model.layout, model.theta)
     a_z = np.linspace(*A_Z_RANGE_MPS2, n_a)
-    out: dict[str, Any] = {"a_z_mps2": a_z.tolist(), "speeds": {}}
-    worst = 0.0
-    for speed in speeds_mps:
+    speeds: dict[str, Any] = {}
+    for speed in SPEEDS_MPS:
         x, a_c = _circle_points(speed, n_phase)
-        X = np.repeat(x[:, None, :], n_a, axis=1)  # (phase, a, 6)
+        X = np.repeat(x[:, None, :], n_a, axis=1)  # (phase, a_z, 6)
         A = np.repeat(a_c[:, None, :], n_a, axis=1)
         A[..., 2] = a_z[None, :]
-        dz = res(X, A)[..., 5]
         up, dn = A.copy(), A.copy()
         up[..., 2] += h_mps2
         dn[..., 2] -= h_mps2
         slope = (res(X, up)[..., 5] - res(X, dn)[..., 5]) / (2 * h_mps2)
-        dx_slope = None
-        upx, dnx = A.copy(), A.copy()
-        upx[..., 0] += h_mps2
-        dnx[..., 0] -= h_mps2
-        dx_slope = (res(X, upx)[..., 3] - res(X, dnx)[..., 3]) / (2 * h_mps2)
-        i0 = int(np.argmin(np.abs(a_z)))
-        out["speeds"][f"{speed:g}"] = {
+        at_zero = A[:, :1].copy()
+        at_zero[..., 2] = 0.0
+        speeds[f"{speed:g}"] = {
             "max_abs_slope": float(np.max(np.abs(slope))),
             "mean_slope": float(np.mean(slope)),
-            "d_z_at_a_z_0_mps2": float(np.mean(dz[:, i0])),
-            "mean_dx_dax": float(np.mean(dx_slope)),
-            "d_z_mean_mps2": np.mean(dz, axis=0).tolist(),
+            "d_z_at_a_z_0_mps2": float(np.mean(res(X[:, :1], at_zero)[..., 5])),
         }
-        worst = max(worst, float(np.max(np.abs(slope))))
     k = FIRMWARE_MASS_KG / TRUE_MASS_KG - 1.0
-    out["max_abs_slope"] = worst
-    out["physics_slope"] = k
-    out["physics_d_z_at_hover_mps2"] = k * GRAVITY_MPS2
-    out["bound"] = SLOPE_BOUND
-    out["ok"] = worst <= SLOPE_BOUND
+    return {
+        "speeds": speeds,
+        "max_abs_slope": max(b["max_abs_slope"] for b in speeds.values()),
+        "physics_slope": k,
+        "physics_d_z_at_a_z_0_mps2": k * GRAVITY_MPS2,
+    }
+
+
+def _physics_checks(phys: dict[str, Any]) -> list[Check]:
+    checks = [
+        Check.at_most(
+            "max_abs_dd_z_da_z",
+            phys["max_abs_slope"],
+            SLOPE_BOUND,
+            "1",
+            "largest |∂d_z/∂a_z| over a_z in [-1.5, 1.5] m/s² along the 1 m circle at hover and "
+            f"at 0.4 m/s (physics m_fw/m_true - 1 = {phys['physics_slope']:.3f})",
+        )
+    ]
+    for speed, body in phys["speeds"].items():
+        checks.append(
+            Check.near(
+                f"d_z_at_a_z_0_{speed}mps",
+                body["d_z_at_a_z_0_mps2"],
+                phys["physics_d_z_at_a_z_0_mps2"],
+                HOVER_TOLERANCE_MPS2,
+                "m/s²",
+                f"vertical residual at a_z = 0 on the 1 m circle at {speed} m/s: the mass "
+                "residual (m_fw/m_true - 1) g",
+            )
+        )
+    return checks
+
+
+def _slices(phys: dict[str, Any]) -> list[ResidualSlice]:
+    values = np.linspace(*A_Z_RANGE_MPS2, 61)
+    out = []
+    for speed in SPEEDS_MPS:
+        x, a_c = _circle_points(speed, 1)
+        out.append(
+            ResidualSlice(
+                name=f"d_z vs a_z on the 1 m circle at {speed:g} m/s",
+                x=x[0],
+                u=a_c[0],
+                input_index=8,
+                values=values,
+                output_index=5,
+                input_label="a_z (m/s²)",
+                output_label="d_z (m/s²)",
+                truth=phys["physics_slope"] * (values + GRAVITY_MPS2),
+            )
+        )
     return out
 
 
-@dataclass(frozen=True)
-class StationModelCard:
-    summary: dict[str, Any]
-    """JSON-able: validation errors, physics checks, lag, data hashes."""
-    figure: dict[str, Any]
-    """What the PNG plots (arrays)."""
-
-    @staticmethod
-    def paths(model_path: str | Path) -> tuple[Path, Path]:
-        p = Path(model_path)
-        return p.with_suffix(".card.json"), p.with_suffix(".card.png")
-
-    def text(self) -> str:
-        s = self.summary
-        v = s["validation_1s"]
-        ph = s["physics"]
-        lines = [
-            "model card",
-            f"  validation flight   {s['validation_flight']}",
-            f"  1 s v RMSE          KNODE {v['knode_mps']:.4f} m/s, nominal {v['nominal_mps']:.4f}"
-            f" m/s: ratio {v['ratio']:.3f} (must be <= 0.5)",
-            f"  1 s p RMSE          KNODE {v['knode_p_m']:.4f} m, nominal {v['nominal_p_m']:.4f} m",
-            f"  max |dd_z/da_z|     {ph['max_abs_slope']:.3f} over a_z in [-1.5, 1.5] on the 1 m "
-            f"circle at 0 and 0.4 m/s (physics {ph['physics_slope']:.3f}, bound {ph['bound']})",
-        ]
-        for speed, body in ph["speeds"].items():
-            lines.append(
-                f"  at {speed} m/s           d_z(a_z=0) {body['d_z_at_a_z_0_mps2']:+.3f} m/s^2 "
-                f"(physics {ph['physics_d_z_at_hover_mps2']:+.3f}), mean dd_z/da_z "
-                f"{body['mean_slope']:+.3f}, mean dd_x/da_x {body['mean_dx_dax']:+.3f}"
-            )
-        lag = s.get("lag")
-        if lag:
-            h, z = lag["horizontal"], lag["vertical"]
-            lines.append(
-                f"  lag                 horizontal tau {1e3 * h['tau_s']:.0f} ms + delay "
-                f"{1e3 * h['delay_s']:.0f} ms (gain {h['gain']:.3f}); vertical tau "
-                f"{1e3 * z['tau_s']:.0f} ms + delay {1e3 * z['delay_s']:.0f} ms "
-                f"(gain {z['gain']:.3f})"
-            )
-        lines.append(f"  checks              {'PASS' if s['ok'] else 'FAIL'}")
-        return "\n".join(lines)
-
-    def write(self, model_path: str | Path) -> tuple[Path, Path]:
-        json_path, png_path = self.paths(model_path)
-        json_path.write_text(json.dumps(self.summary, indent=1, allow_nan=False) + "\n")
-        self._plot(png_path)
-        return json_path, png_path
-
-    def _plot(self, path: Path) -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        f = self.figure
-        fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-        t = np.asarray(f["t_s"])
-        for ax, i, name in ((axes[0], 0, "v_x"), (axes[1], 2, "v_z")):
-            ax.plot(t, np.asarray(f["measured"])[:, i], "k", lw=1.2, label="measured")
-            ax.plot(t, np.asarray(f["knode"])[:, i], "C0", lw=1, label="KNODE")
-            ax.plot(t, np.asarray(f["nominal"])[:, i], "C3", lw=1, label="nominal")
-            ax.set_xlabel("t [s] (1 s open-loop rollouts, restarted each second)")
-            ax.set_ylabel(f"{name} [m/s]")
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        ph = self.summary["physics"]
-        a_z = np.asarray(f["a_z_mps2"])
-        for speed, body in f["slices"].items():
-            axes[2].plot(a_z, body, label=f"KNODE, {speed} m/s on the 1 m circle")
-        axes[2].plot(
-            a_z, ph["physics_slope"] * (a_z + GRAVITY_MPS2), "k--", lw=1, label="(m_fw/m - 1)(a_z+g)"
-        )
-        axes[2].set_xlabel("a_z [m/s^2]")
-        axes[2].set_ylabel("d_z [m/s^2]")
-        axes[2].grid(alpha=0.3)
-        axes[2].legend(fontsize=8)
-        fig.suptitle(
-            f"validation: {self.summary['validation_flight']}; "
-            f"max |dd_z/da_z| {ph['max_abs_slope']:.3f}"
-        )
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+def _concatenated(flights: list[FlightData]) -> FlightData:
+    """The flights back to back on one time grid (for the card's data record only)."""
+    dt = flights[0].dt_s
+    x = np.concatenate([f.x for f in flights])
+    u = np.concatenate([f.u for f in flights])
+    return FlightData(dt * np.arange(len(x)), x, u)
 
 
-def _stitched_rollouts(
-    data: FlightData, rhs, kw: dict[str, Any], horizon: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Open-loop predictions restarted from the measured state every ``horizon`` samples."""
-    n = (len(data) - 1) // horizon
-    x = torch.tensor(data.x[: n * horizon + 1 : horizon][:n], dtype=torch.float64)
-    idx = np.arange(n)[:, None] * horizon + np.arange(horizon)[None, :]
-    u = torch.tensor(data.u[idx], dtype=torch.float64)
-    dt = torch.tensor(np.diff(data.t_s)[idx], dtype=torch.float64)
-    with torch.no_grad():
-        pred = rollout(rhs, x, u, dt, kw).numpy().reshape(n * horizon, -1)
-    t = data.t_s[1 : n * horizon + 1] - data.t_s[0]
-    return t, pred
-
-
-def station_model_card(
+def station_card_document(
     model: KnodeModel,
-    report: StationTrainingReport,
     lag: LagModel | None,
     validation: FlightData,
-) -> StationModelCard:
-    """The card of a model trained by :func:`~groundstation.station.training.train_gs_knode`."""
+    *,
+    train: list[FlightData],
+    model_file: str,
+    command: str,
+    date_utc: str | None = None,
+) -> dict[str, Any]:
+    """The card of a station model (module docstring), from the model and the flights."""
     training = model.training
-    cfg = TrainingConfig(**training["config"])
+    cfg = parse_config(training["config"], TrainingConfig, "the model's training record")
     kw = SOLVERS[cfg.solver](cfg)
-    horizon = report.knode.horizon
+    horizon = horizon_samples(validation, cfg.eval_horizon_s)
+    groups = STATE_GROUPS["accel"]
+    n_lag = len(validation) - len(lagged_flight(validation, lag))
+    val = validation.slice(n_lag, len(validation))  # the samples the training validated on
     net = model.residual()
     net.eval()
-    val_l = lagged_flight(validation, lag)
-    t, knode = _stitched_rollouts(val_l, knode_rhs(double_integrator_xdot, net), kw, horizon)
-    val_raw = validation.slice(len(validation) - len(val_l), len(validation))
-    _, nominal = _stitched_rollouts(val_raw, double_integrator_xdot, kw, horizon)
-    measured = val_l.x[1 : len(t) + 1]
-    physics = physics_slices(model)
-    e_k = report.knode_raw_input.multi_step
-    e_n = report.nominal.multi_step
-    ratio = e_k["v"] / e_n["v"]
-    summary = {
-        "validation_flight": training.get("collection", {}).get("validation", {}).get("file")
-        or training.get("collection", {}).get("validation", {}).get("run_id", "?"),
-        "train_flights": [
-            m.get("file") or m.get("run_id") for m in training.get("collection", {}).get("train", [])
-        ],
-        "data_sha256": training.get("data_sha256"),
-        "validation_1s": {
-            "horizon_samples": horizon,
-            "knode_mps": e_k["v"],
-            "knode_p_m": e_k["p"],
-            "knode_lagged_input_mps": report.knode.multi_step["v"],
-            "nominal_mps": e_n["v"],
-            "nominal_p_m": e_n["p"],
-            "nominal_lagged_input_mps": report.nominal_lagged.multi_step["v"],
-            "ratio": ratio,
-        },
-        "physics": {k: v for k, v in physics.items() if k != "a_z_mps2"},
-        "lag": None if lag is None else lag.as_dict(),
-        "best_epoch": report.best_epoch,
-        "epochs_run": report.epochs_run,
-        "ok": bool(physics["ok"] and ratio <= 0.5),
-    }
-    for body in summary["physics"]["speeds"].values():
-        body.pop("d_z_mean_mps2")
-    figure = {
-        "t_s": t,
-        "measured": measured[:, 3:6],
-        "knode": knode[:, 3:6],
-        "nominal": nominal[:, 3:6],
-        "a_z_mps2": physics["a_z_mps2"],
-        "slices": {s: b["d_z_mean_mps2"] for s, b in physics["speeds"].items()},
-    }
-    return StationModelCard(summary, figure)
+    losses = tuple(training["train_loss"])
+    nominal_v = training["nominal_validation_v_rmse_mps"]
+    report = TrainingReport(
+        knode=evaluate(val, knode_rhs(double_integrator_xdot, net), kw, horizon, groups),
+        nominal=evaluate(val, double_integrator_xdot, kw, horizon, groups),
+        train_loss=losses,
+        n_train_windows=int(training["n_train_windows"]),
+        n_holdout_samples=len(val),
+        wall_time_s=0.0,
+        validation_ratio=tuple(v / nominal_v for v in training["validation_v_rmse_mps"]),
+        best_epoch=int(training["best_epoch"]) - 1,  # index into train_loss
+        validation_source="separate flight",
+    )
+    phys = physics_slices(model)
+    coll = training.get("collection", {})
+    names = [m.get("file") or m.get("run_id", "?") for m in coll.get("train", [])]
+    val_name = coll.get("validation", {}).get("file") or coll.get("validation", {}).get("run_id")
+    notes = [
+        "Prediction: the setpoint as the MPC feeds its model; the model was trained with each "
+        "increment paired with the lagged setpoint (training record 'lag').",
+    ]
+    if lag is not None:
+        h, z = lag.horizontal, lag.vertical
+        notes.append(
+            f"Identified lag on the training flights: horizontal tau {1e3 * h.tau_s:.0f} ms + "
+            f"delay {1e3 * h.delay_s:.0f} ms, gain {h.gain:.3f}; vertical tau "
+            f"{1e3 * z.tau_s:.0f} ms + delay {1e3 * z.delay_s:.0f} ms, gain {z.gain:.3f} "
+            f"(physics: gain m_fw/m_true = {FIRMWARE_MASS_KG / TRUE_MASS_KG:.3f})."
+        )
+    notes.append(f"Training data hashes (per flight): {training.get('data_sha256')}")
+    doc = card_document(
+        model,
+        report,
+        model_file=model_file,
+        command=command,
+        train=_concatenated(train),
+        train_source=", ".join(names) + " (back to back)",
+        validation=val,
+        validation_source=str(val_name),
+        physics_checks=_physics_checks(phys),
+        prediction_checks=heldout_checks(report),
+        notes=notes,
+        date_utc=date_utc,
+    )
+    doc["physics"] = phys
+    return doc
+
+
+def write_station_card(
+    model_path: str | Path,
+    model: KnodeModel,
+    lag: LagModel | None,
+    validation: FlightData,
+    *,
+    train: list[FlightData],
+    command: str,
+) -> dict[str, Any]:
+    """Write the card (JSON, Markdown, PNG) beside ``model_path``; returns the document."""
+    doc = station_card_document(
+        model, lag, validation, train=train, model_file=Path(model_path).name, command=command
+    )
+    paths = write_card(model_path, doc)
+    n_lag = len(validation) - len(lagged_flight(validation, lag))
+    plot_card(
+        card_paths(model_path)["png"],
+        model,
+        validation.slice(n_lag, len(validation)),
+        state_indices=[3, 4, 5],
+        state_labels=["v_x (m/s)", "v_y (m/s)", "v_z (m/s)"],
+        slices=_slices(doc["physics"]),
+        nominal_xdot=double_integrator_xdot,
+    )
+    return {**doc, "_paths": {k: str(v) for k, v in paths.items()}}
