@@ -9,24 +9,24 @@ import numpy as np
 import pytest
 import torch
 
-from firmware_sim.config import ConfigError, parse_config
 from groundstation.control.controllers import build_controller
 from groundstation.control.levels import AccelReference
 from groundstation.control.limits import limit_acceleration
+from groundstation.experiments.collection import load_steps
 from groundstation.learning.lag import fit_fir, fit_lag, lag_weights, lagged_input
 from groundstation.learning.model_card import load_card
 from groundstation.learning.train import TrainingConfig, knode_rhs
 from groundstation.models.knode import double_integrator_xdot, load_model
-from groundstation.station.collection import load_steps
-from groundstation.station.config import DEFAULT_GS_MODEL
 from groundstation.station.excitation import Excitation, ExcitationConfig
 from groundstation.station.model_card import HOVER_TOLERANCE_MPS2, SLOPE_BOUND, physics_slices
+from groundstation.station.station_config import DEFAULT_GS_MODEL
 from groundstation.station.training import (
     LagModel,
     lagged_flight,
     load_station_model_config,
     rk4_rollout,
 )
+from quadcommon.config import ConfigError, parse_config
 
 # ---- excitation -------------------------------------------------------------------------------
 

@@ -12,12 +12,18 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from firmware_sim.emulator import load_emulator_config
 from firmware_sim.scenario import first_payload_time_s
 from groundstation.dashboard.station import StationDashboard, replay_dashboard
+from groundstation.experiments.collection import (
+    FLIGHTS_DIR,
+    collect_plan,
+    load_collection_plan,
+    load_steps,
+    run_steps,
+)
 from groundstation.experiments.sitl_study import run_sitl_study
+from groundstation.learning.model_card import card_summary
 from groundstation.models.knode import save_model
 from groundstation.station.app import (
     free_port,
@@ -29,23 +35,14 @@ from groundstation.station.app import (
     wait_for_port_owner,
 )
 from groundstation.station.core import build_station_core
+from groundstation.station.model_card import write_station_card
 from groundstation.station.operator import BlipResumer
-from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
+from groundstation.station.recording import StationRecorder, open_station_log
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
 from groundstation.station.station_config import load_station_config
-from groundstation.learning.model_card import card_summary
-from groundstation.station.collection import (
-    FLIGHTS_DIR,
-    collect_plan,
-    load_collection_plan,
-    load_steps,
-    run_steps,
-)
-from groundstation.station.model_card import write_station_card
 from groundstation.station.training import load_station_model_config, train_gs_knode
 from quadcommon.config import ConfigError
-from quadcommon.logbook.run import open_run
 
 __all__ = [
     "cmd_collect",
@@ -201,7 +198,8 @@ def cmd_demo(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    """Fly the collection plan's flights and export their steps (:mod:`.collection`)."""
+    """Fly the collection plan's flights and export their steps
+    (:mod:`groundstation.experiments.collection`)."""
 
     plan = load_collection_plan(args.plan)
     if args.only:

@@ -30,8 +30,8 @@ import numpy as np
 from pydantic import Field, model_validator
 from pydantic.dataclasses import dataclass
 
-from firmware_sim.config import STRICT
-from firmware_sim.state import GRAVITY_MPS2
+from quadcommon.config import STRICT
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = ["MAX_AMPLITUDE_MPS2", "Excitation", "ExcitationConfig"]
 

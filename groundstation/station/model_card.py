@@ -24,8 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.config import parse_config
-from firmware_sim.state import GRAVITY_MPS2
 from groundstation.learning.dataset import FlightData
 from groundstation.learning.model_card import (
     Check,
@@ -47,6 +45,8 @@ from groundstation.learning.train import (
 )
 from groundstation.models.knode import KnodeModel, NumpyResidual, double_integrator_xdot
 from groundstation.station.training import LagModel, lagged_flight
+from quadcommon.config import parse_config
+from quadcommon.state import GRAVITY_MPS2
 
 __all__ = [
     "FIRMWARE_MASS_KG",

@@ -10,8 +10,8 @@ from typing import Annotated
 from pydantic import Field
 from pydantic.dataclasses import dataclass
 
-from quadcommon.config import STRICT, find_config, load_toml
 from groundstation.station.excitation import ExcitationConfig
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = ["DEFAULT_GS_MODEL", "StationConfig", "load_station_config"]
 

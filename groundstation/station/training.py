@@ -1,7 +1,8 @@
 """The ground station's KNODE (9 -> 6, 4 tanh units) from collection flights (docs/learning.md).
 
 Data: what the station itself sees at its control rate on excited collection flights
-(:mod:`.collection`): ``x = [p (mocap), v (the velocity filter)]`` and the acceleration
+(:mod:`groundstation.experiments.collection`): ``x = [p (mocap), v (the velocity
+filter)]`` and the acceleration
 setpoint sent, held until the next step. Structure (``[station_model]`` of
 ``configs/learning/gs_knode4.toml``):
 
@@ -46,7 +47,6 @@ import torch
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
 from groundstation.learning.dataset import FlightData, make_windows
 from groundstation.learning.lag import FirFit, LagFit, fit_fir, fit_lag, lag_weights, lagged_input
 from groundstation.learning.train import (
@@ -62,6 +62,7 @@ from groundstation.learning.train import (
     named_input_groups,
 )
 from groundstation.models.knode import KnodeModel, KnodeResidual, double_integrator_xdot
+from quadcommon.config import STRICT, find_config, load_toml
 
 __all__ = [
     "LagModel",

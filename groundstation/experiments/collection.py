@@ -24,16 +24,16 @@ import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as config_dataclass
 
-from firmware_sim.config import STRICT, find_config, load_toml
 from firmware_sim.emulator import EmulatorConfig
+from groundstation.experiments.inproc import fly_in_process
 from groundstation.learning.dataset import FlightData
-from groundstation.logbook.run import make_run_id, open_run
-from groundstation.station.config import StationConfig
 from groundstation.station.core import build_station_core
 from groundstation.station.excitation import ExcitationConfig
-from groundstation.station.inproc import fly_in_process
 from groundstation.station.recording import STEP_TOPIC, StationRecorder, open_station_log
+from groundstation.station.station_config import StationConfig
 from groundstation.station.training import flight_data_from_steps
+from quadcommon.config import STRICT, find_config, load_toml
+from quadcommon.logbook.run import make_run_id, open_run
 
 __all__ = [
     "FLIGHTS_DIR",
