@@ -18,7 +18,7 @@ from groundstation.learning.model_card import load_card
 from groundstation.learning.train import TrainingConfig, knode_rhs
 from groundstation.models.knode import double_integrator_xdot, load_model
 from groundstation.station.excitation import Excitation, ExcitationConfig
-from groundstation.station.model_card import HOVER_TOLERANCE_MPS2, SLOPE_BOUND, physics_slices
+from groundstation.station.station_card import HOVER_TOLERANCE_MPS2, SLOPE_BOUND, physics_slices
 from groundstation.station.station_config import DEFAULT_GS_MODEL
 from groundstation.station.training import (
     LagModel,
@@ -73,9 +73,9 @@ def test_the_dither_is_sent_within_the_limits_and_l1_is_told_the_sent_value():
     told = []
     real_step = ctrl.l1.step
 
-    def spy(state, x, u_applied):
+    def spy(state, x, u_applied, **kw):
         told.append(np.array(u_applied))
-        return real_step(state, x, u_applied)
+        return real_step(state, x, u_applied, **kw)
 
     ctrl.level.l1.step = spy
     p = np.tile([0.0, 0.0, 1.0], (21, 1))

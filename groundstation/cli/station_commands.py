@@ -35,7 +35,7 @@ from groundstation.station.app import (
     wait_for_port_owner,
 )
 from groundstation.station.core import build_station_core
-from groundstation.station.model_card import write_station_card
+from groundstation.station.station_card import write_station_card
 from groundstation.station.operator import BlipResumer
 from groundstation.station.recording import StationRecorder, open_station_log
 from groundstation.station.replay import ReplayError, replay_run
