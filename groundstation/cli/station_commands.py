@@ -35,11 +35,11 @@ from groundstation.station.app import (
     wait_for_port_owner,
 )
 from groundstation.station.core import build_station_core
-from groundstation.station.station_card import write_station_card
 from groundstation.station.operator import BlipResumer
 from groundstation.station.recording import StationRecorder, open_station_log
 from groundstation.station.replay import ReplayError, replay_run
 from groundstation.station.runner import fly_over_wire
+from groundstation.station.station_card import write_station_card
 from groundstation.station.station_config import load_station_config
 from groundstation.station.training import load_station_model_config, train_gs_knode
 from quadcommon.config import ConfigError
