@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench replay-logs clean
+.PHONY: demo test lint bench replay-logs models clean
 
 $(STAMP): pyproject.toml setup.py
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed"'
@@ -36,6 +36,11 @@ bench: $(STAMP)
 # control behaviour means running this and committing tests/data/replay).
 replay-logs: $(STAMP)
 	$(PY) -m groundstation.experiments.testlogs tests/data/replay
+
+# Regenerate the shipped learned models and their model cards from the flights committed in
+# groundstation/data/training/ (docs/learning.md); a few minutes per model on one core.
+models: $(STAMP)
+	nice -n 10 $(VENV)/bin/groundstation train --sim --excite --out groundstation/data/knode32_sim.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

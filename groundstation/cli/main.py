@@ -29,9 +29,9 @@ from groundstation.control.controllers import (
 from groundstation.control.lockstep import LOCKSTEP_BUDGET_S
 from groundstation.experiments.closed_loop import run_flight
 from groundstation.experiments.estimation_study import run_estimation_study
-from groundstation.experiments.knode_sim import load_sim_knode, train_sim_knode
+from groundstation.experiments.knode_sim import Excitation, load_sim_knode, train_sim_knode
 from groundstation.experiments.study import run_sim_study
-from groundstation.models.knode import hover_thrust_N
+from groundstation.learning.model_card import card_summary
 from groundstation.reference import load_trajectory
 from quadcommon.config import ConfigError
 
@@ -110,7 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--log", help="a recorded station run: the ground station's 9 -> 6 model")
     train.add_argument("--out", required=True, help="where to write the model")
     train.add_argument(
-        "--training-config", default="gs_knode4", help="configs/learning (with --log)"
+        "--training-config",
+        default=None,
+        help="configs/learning (default: gs_knode4 with --log, sim_knode32 with --sim)",
+    )
+    train.add_argument(
+        "--excite",
+        action="store_true",
+        help="with --sim: train on the circle flown with a PRBS dither on the command",
+    )
+    train.add_argument(
+        "--collect",
+        action="store_true",
+        help="with --sim: fly the training, validation and test flights again "
+        "(default: the committed ones in groundstation/data/training/)",
     )
     train.add_argument(
         "--include-takeoff", dest="trajectory_only", action="store_false",
@@ -249,12 +262,23 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.log:
+        if args.training_config is None:
+            args.training_config = "gs_knode4"
         return cmd_train_log(args)
-    model, report = train_sim_knode(args.out)
+    command = "groundstation train --sim" + " --excite" * args.excite
+    command += f" --out {args.out}"
+    if args.training_config:
+        command += f" --training-config {args.training_config}"
+    _, report, card = train_sim_knode(
+        args.out,
+        config=args.training_config or "sim_knode32",
+        excitation=Excitation() if args.excite else None,
+        collect=args.collect,
+        command=command,
+    )
     print(report.table())
-    eta = hover_thrust_N(model, (0.0, 0.0, 1.0))
-    print(f"hover thrust of the learned model at (0, 0, 1): {eta:.4f} N (0.04 kg x g = 0.3924 N)")
-    print(f"wrote {args.out}")
+    print(card_summary(card))
+    print(f"wrote {args.out} and its model card beside it")
     return 0
 
 
