@@ -69,6 +69,7 @@ __all__ = [
     "save_flight",
     "train_sim_knode",
     "truth_residual",
+    "write_sim_card",
 ]
 
 DATA_DIR = Path(str(files("groundstation") / "data"))
@@ -450,28 +451,52 @@ def train_sim_knode(
     )
     if out_path is None:
         return model, report, None
-    out_path = Path(out_path)
     save_model(model, out_path)
+    return model, report, write_sim_card(out_path, report, command=command, config=config)
+
+
+def write_sim_card(
+    model_path: str | Path,
+    report: TrainingReport | None = None,
+    *,
+    command: str = "groundstation train --sim",
+    config: str = "sim_knode32",
+) -> dict[str, Any]:
+    """Write the card beside a simulation-study model file (``report``: the training's;
+    None: rebuilt from the model's training record). Returns the card."""
+    model_path = Path(model_path)
+    model = load_model(model_path, expected_layout=SIM_LAYOUT)
+    if report is None:
+        report = TrainingReport.from_record(model.training)
+    coll = model.training["collection"]
+    excited = bool(coll["train"].get("excitation"))
+    files = flight_files(excited)
+    (train, _), (val, _), (test, _) = (
+        load_flight(files[r]) for r in ("train", "validation", "test")
+    )
+    if train.content_hash() != model.training["data_sha256"]:
+        raise ValueError(f"{model_path}: trained on other data than {files['train']}")
+    cfg = load_training_config(config)
     doc = card_document(
         model,
         report,
-        model_file=out_path.name,
+        model_file=model_path.name,
         command=command,
         train=train,
-        train_source=_source(train_meta),
+        train_source=_source(coll["train"]),
         validation=val,
-        validation_source=_source(val_meta),
+        validation_source=_source(coll["validation"]),
         test=test,
-        test_source=_source(test_meta),
+        test_source=_source(coll["test"]),
         physics_checks=physics_checks(model),
         notes=[
             "physics checks compare with the rigid body at the true mass (0.04 kg) minus the "
             "nominal (0.03 kg); the plant's motor lag (12.5 ms) is not in that truth",
         ],
     )
-    write_card(out_path, doc)
+    write_card(model_path, doc)
     plot_card(
-        card_paths(out_path)["png"],
+        card_paths(model_path)["png"],
         model,
         val,
         state_indices=[2, 3, 4, 5],
@@ -480,7 +505,7 @@ def train_sim_knode(
         horizon_s=cfg.eval_horizon_s,
         odeint_kwargs=SOLVERS[cfg.solver](cfg),
     )
-    return model, report, doc
+    return doc
 
 
 def load_sim_knode(path: str | Path | None = None) -> KnodeModel:

@@ -217,7 +217,7 @@ def card_document(
             "config": model.training.get("config", {}),
             "best_epoch": report.best_epoch,
             "epochs_run": len(report.train_loss),
-            "final_train_loss": report.train_loss[report.best_epoch],
+            "final_train_loss": model.training.get("final_train_loss"),
             "validation_ratio_best": min(report.validation_ratio, default=float("nan")),
             "collection": model.training.get("collection", {}),
         },

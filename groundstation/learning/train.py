@@ -407,6 +407,29 @@ class TrainingReport:
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_record(cls, training: dict[str, Any]) -> TrainingReport:
+        """The report as far as a model's training record keeps it (to write a card for a
+        model file without training again): ``train_loss`` holds only the kept epoch's loss,
+        at its index; ``wall_time_s`` and ``n_train_windows`` are not recorded (nan, 0)."""
+        val = training["validation"]
+        loss = [math.nan] * val["epochs_run"]
+        loss[val["best_epoch"]] = training["final_train_loss"]
+        test = training.get("test")
+        return cls(
+            knode=PredictionError(**training["holdout"]["knode"]),
+            nominal=PredictionError(**training["holdout"]["nominal"]),
+            train_loss=tuple(loss),
+            n_train_windows=0,
+            n_holdout_samples=val["samples"],
+            wall_time_s=math.nan,
+            validation_ratio=tuple(val["ratio_history"]),
+            best_epoch=val["best_epoch"],
+            validation_source=val["source"],
+            test_knode=PredictionError(**test["knode"]) if test else None,
+            test_nominal=PredictionError(**test["nominal"]) if test else None,
+        )
+
     def table(self) -> str:
         """Held-out RMSE per state group, KNODE beside nominal, as printable text."""
         lines = [
