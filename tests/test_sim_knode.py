@@ -91,11 +91,7 @@ class _Out:
 
 
 class _Constant:
-    config = None
     period_s = 0.02
-
-    def reset(self, t_s, x):
-        pass
 
     def update(self, t_s, x, trajectory):
         return _Out(np.array([0.4, 0.0, 0.0, 0.0]))
@@ -111,7 +107,11 @@ def test_dither_is_bounded_binary_and_held_for_its_bit():
     after = dither[t >= 1.0]
     amp = np.array([0.03, 3e-6, 3e-6, 2e-6])
     assert np.allclose(np.abs(after), amp, rtol=1e-9, atol=0)
-    # one sign per 0.1 s bit (5 control steps), both signs present on every input
-    bits = after.reshape(-1, 5, 4)
-    assert np.all(bits == bits[:, :1])
+    # one sign vector per 0.1 s bit (5 control steps, give or take one at a float edge)
+    bit = ((t[t >= 1.0] - 1.0) // 0.1).astype(int)
+    counts = np.bincount(bit)
+    assert set(counts[:-1]) <= {4, 5, 6} and counts.sum() == len(after)
+    for b in range(bit.max() + 1):
+        assert np.all(after[bit == b] == after[bit == b][0])
+    assert len({tuple(np.sign(after[bit == b][0])) for b in range(bit.max() + 1)}) >= 6
     assert np.all((after > 0).any(axis=0) & (after < 0).any(axis=0))

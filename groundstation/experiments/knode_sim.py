@@ -29,7 +29,7 @@ import torch
 
 from firmware_sim.airframe import load_vehicle
 from firmware_sim.scenario import load_scenario
-from groundstation.control.controllers import ControlOutput, build_controller, load_nominal
+from groundstation.control.controllers import build_controller, load_nominal
 from groundstation.experiments.closed_loop import run_flight
 from groundstation.learning.dataset import FlightData
 from groundstation.learning.model_card import (
@@ -110,7 +110,8 @@ class Excitation:
     """Body torque dither, N·m (3 % of the rotors' roll authority): the vehicle tilts by up to
     about ±8°, the steady tilt of the grid's fastest circle (3 m at 2 m/s: 7.7°)."""
     bit_s: float = 0.1
-    """Hold of each random sign, s."""
+    """Hold of each random sign, s (edges at the float ``(t − start_s) // bit_s``, so a bit
+    can be one control step shorter or longer: kept, the committed flight was made so)."""
     start_s: float = 1.0
     seed: int = 0
 
@@ -119,32 +120,30 @@ class Excitation:
 
 
 class _Dithered:
-    """A controller whose command carries an :class:`Excitation` (the applied one is logged)."""
+    """A controller whose command carries an :class:`Excitation` (the applied one is logged).
+
+    Everything but ``update`` is the wrapped controller's."""
 
     def __init__(self, inner, excitation: Excitation):
         self._inner, self._ex = inner, excitation
-        self.config = inner.config
         self._amp = np.array([excitation.eta_N, *excitation.tau_Nm])
-        self._signs: dict[int, np.ndarray] = {}
+        self._signs: list[np.ndarray] = []
         self._rng = np.random.default_rng(excitation.seed)
 
-    @property
-    def period_s(self) -> float:
-        return self._inner.period_s
-
-    def reset(self, t_s: float, x: np.ndarray) -> None:
-        self._inner.reset(t_s, x)
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
 
     def _sign(self, bit: int) -> np.ndarray:
         while len(self._signs) <= bit:  # drawn in order: independent of the call pattern
-            self._signs[len(self._signs)] = self._rng.choice([-1.0, 1.0], size=4)
+            self._signs.append(self._rng.choice([-1.0, 1.0], size=4))
         return self._signs[bit]
 
-    def update(self, t_s: float, x: np.ndarray, trajectory) -> ControlOutput:
-        out = self._inner.update(t_s, x, trajectory)
+    def update(self, t_s: float, x: np.ndarray, *args, **kwargs):
+        out = self._inner.update(t_s, x, *args, **kwargs)
         if t_s < self._ex.start_s:
             return out
-        bit = int((t_s - self._ex.start_s) // self._ex.bit_s + 1e-9)
+        # float floor division: a bit's edge can fall one control step early or late
+        bit = int((t_s - self._ex.start_s) // self._ex.bit_s)
         u = np.asarray(out.u, dtype=float) + self._amp * self._sign(bit)
         u[0] = max(u[0], 0.0)
         return dataclasses.replace(out, u=u)
