@@ -37,9 +37,11 @@ bench: $(STAMP)
 replay-logs: $(STAMP)
 	$(PY) -m groundstation.experiments.testlogs tests/data/replay
 
-# Regenerate the shipped KNODE models from the training flights committed in the repository
-# (docs/learning.md). The station's model card is written beside it.
+# Regenerate the shipped learned models and their model cards from the flights committed in
+# the repository (docs/learning.md): the simulation study's KNODE-32 from
+# groundstation/data/training/, the station's KNODE-4 from groundstation/data/flights/.
 models: $(STAMP)
+	nice -n 10 $(VENV)/bin/groundstation train --sim --excite --out groundstation/data/knode32_sim.json
 	nice -n 10 $(VENV)/bin/groundstation train --station gs_knode4 --out groundstation/data/knode4_gs.json
 
 # Re-fly the station model's collection flights (lockstep SITL in process, deterministic) into
