@@ -1,7 +1,7 @@
 """A simulated motion-capture system (a Vicon stand-in): the true pose, with configurable
 noise, latency and dropouts, published over Zenoh as a ROS 2 ``geometry_msgs/msg/PoseStamped``.
 
-Wire format (DESIGN.md, notes/ecosystem.md §3):
+Wire format (docs/conventions.md, docs/station.md):
 
 * key ``mocap/<body>/pose`` (what zenoh-bridge-ros2dds maps the ROS topic ``/mocap/<body>/pose``
   to), payload CDR little-endian (``00 01 00 00`` header) serialised with ``rosbags``,

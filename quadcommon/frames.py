@@ -1,6 +1,6 @@
 """Frame conversions between the project's convention and the wire's: the only place they happen.
 
-Inside the project the world frame is ENU and the body frame FLU (DESIGN.md); MAVLink speaks
+Inside the project the world frame is ENU and the body frame FLU (docs/conventions.md); MAVLink speaks
 NED / FRD. The conversions are MAVROS's (``ftf_frame_conversions.cpp``):
 
 * world vectors (position, velocity, acceleration): ENU ``(x, y, z)`` -> NED ``(y, x, -z)``;

@@ -1,4 +1,4 @@
-"""The six controllers in closed loop on the true plant (issue 3's closed-loop claims)."""
+"""The six controllers in closed loop on the true plant (the paper's closed-loop claims, docs/results.md)."""
 
 from __future__ import annotations
 

@@ -446,7 +446,7 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
     # Recent Chromium no longer falls back to SwiftShader WebGL by itself; without these
-    # the canvas stays blank with no error (notes/ecosystem.md, section 4).
+    # the canvas stays blank with no error (docs/testing.md).
     "--enable-unsafe-swiftshader",
     "--use-angle=swiftshader",
 ]

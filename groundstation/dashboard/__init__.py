@@ -1,4 +1,4 @@
-"""Viser web dashboard (issue 9): live state, σ̂ and loop health in the browser, and replay.
+"""Viser web dashboard (docs/station.md): live state, σ̂ and loop health in the browser, and replay.
 
 Interface: the station builds a :class:`DashboardFrame` per control step and calls
 ``Dashboard.push(frame)`` (O(1), never blocks); a render thread draws the newest state at

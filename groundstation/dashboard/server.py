@@ -131,7 +131,7 @@ class Dashboard:
     plot_window_s, trail_s:
         Time spans shown by the plots and by the trail in the scene, s.
     render_hz:
-        Redraw rate of the render thread, Hz (≥ 10 Hz is the goal of issue 9).
+        Redraw rate of the render thread, Hz (≥ 10 Hz is the goal, docs/station.md).
     max_plot_points:
         Points per plot series sent to the browser; longer windows are strided.
     vehicle_arm_m:

@@ -1,7 +1,7 @@
 """KNODE-MPC-Online: the residual relearned during flight, beside the control loop.
 
 After Jiahao, Chee & Hsieh (CoRL'22, the authors' Online-KNODE-MPC code; see
-notes/performance.md sec. 3): each window of recent deployment data (0.15 s) trains a fresh
+docs/decisions.md): each window of recent deployment data (0.15 s) trains a fresh
 small tanh block with the older blocks frozen; the last ``cascade_len`` blocks are kept and
 summed with weights ``exp((i + 1 − n) / τ)`` (newest 1, then e^(−1/τ), e^(−2/τ); the
 authors use τ = 3). The offline model (``base``), if any, stays underneath with weight 1:

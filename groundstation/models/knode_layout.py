@@ -103,7 +103,7 @@ def residual_casadi_function(layout: KnodeLayout) -> ca.Function:
     """``d_theta(x[n_out], u[n_in - n_out], theta[P]) -> d[n_out]``, a standalone SX function.
 
     Keep it a separate Function called from integrators: inlining it into a fully expanded
-    problem made code generation run gcc out of memory (notes/performance.md).
+    problem made code generation run gcc out of memory (docs/performance.md).
     """
     x = ca.SX.sym("x", layout.state_dim)
     u = ca.SX.sym("u", layout.input_dim)

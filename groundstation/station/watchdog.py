@@ -2,7 +2,7 @@
 
 A pose is *stale* when the newest accepted sample arrived more than ``stale_after_s`` ago
 (station clock). The station then commands hover; if mocap has not come back within
-``land_after_s`` of going stale it lands (notes/reliability.md §2). Separately, a jump of
+``land_after_s`` of going stale it lands (docs/station.md). Separately, a jump of
 the sample stamps by more than 1.5 nominal periods is a *sequence gap* (samples lost on the
 way), counted but not by itself stale. With the station stepping at least every control
 period, staleness is detected within ``stale_after_s`` plus one period: 30 + 10 ms < 50 ms.
