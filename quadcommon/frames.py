@@ -1,7 +1,7 @@
 """Frame conversions between the project's convention and the wire's: the only place they happen.
 
-Inside the project the world frame is ENU and the body frame FLU (docs/conventions.md); MAVLink speaks
-NED / FRD. The conversions are MAVROS's (``ftf_frame_conversions.cpp``):
+Inside the project the world frame is ENU and the body frame FLU (docs/conventions.md);
+MAVLink speaks NED / FRD. The conversions are MAVROS's (``ftf_frame_conversions.cpp``):
 
 * world vectors (position, velocity, acceleration): ENU ``(x, y, z)`` -> NED ``(y, x, -z)``;
 * body vectors (rates, specific force): FLU ``(x, y, z)`` -> FRD ``(x, -y, -z)``;

@@ -1,4 +1,5 @@
-"""The six controllers in closed loop on the true plant (the paper's closed-loop claims, docs/results.md)."""
+"""The six controllers in closed loop on the true plant (the paper's closed-loop claims,
+docs/results.md)."""
 
 from __future__ import annotations
 
