@@ -6,7 +6,8 @@ paper's experiment (1 m circle at 0.4 m/s, 2 g payload at 18.5 s) in realtime fo
 mocap → setpoint latency (arrival of the pose in the Zenoh callback to the setpoint
 leaving the socket) median, p90, p99 and max, the core's step time, and the deadline misses
 (latency above one control period, 10 ms). Goals (docs/performance.md): median ≤ 1 ms,
-p99 ≤ 3 ms, no miss over 60 s. The machine is shared and has 2 cores: the emulator takes one of them.
+p99 ≤ 3 ms, no miss over 60 s. The machine is shared and has 2 cores: the emulator takes
+one of them.
 
 As in ``groundstation fly``, a hold that a mocap blip began is resumed at once
 (:class:`~groundstation.station.operator.BlipResumer`); the resumes are counted, and so is
