@@ -173,8 +173,14 @@ def test_realtime_mocap_rate_is_100hz_over_10s():
         f"mocap rate over {t1 - t0:.2f} s: {rate:.2f} Hz, clock lateness {emu.clock.late_s:.4f} s"
     )
     assert rate == pytest.approx(100.0, rel=0.10)
-    # Stamps are consecutive 10 ms instants (no drops with the default config).
-    np.testing.assert_allclose(np.diff(s[in_window]), 0.01, atol=1e-6)
+    # Stamps stay on the 10 ms grid and in order. With the default config nothing is dropped,
+    # but a stall of this VM (up to 172 ms, docs/reliability.md) can cost a sample or two in a
+    # realtime window (once in a fresh-clone run beside other work: one 30 ms step in 997).
+    periods = np.diff(s[in_window]) / 0.01
+    np.testing.assert_allclose(periods, np.round(periods), atol=1e-4)
+    assert periods.min() >= 1
+    missing = int(np.sum(np.round(periods) - 1))
+    assert missing <= 0.02 * periods.size, f"{missing} samples missing of {periods.size}"
 
 
 def _rosbags_pose(stamp_s, p, q_xyzw, frame_id, little_endian=True) -> bytes:
