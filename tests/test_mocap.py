@@ -178,7 +178,7 @@ def test_realtime_mocap_rate_is_100hz_over_10s():
     # realtime window (once in a fresh-clone run beside other work: one 30 ms step in 997).
     periods = np.diff(s[in_window]) / 0.01
     np.testing.assert_allclose(periods, np.round(periods), atol=1e-4)
-    assert periods.min() >= 1
+    assert np.round(periods).min() >= 1
     missing = int(np.sum(np.round(periods) - 1))
     assert missing <= 0.02 * periods.size, f"{missing} samples missing of {periods.size}"
 
