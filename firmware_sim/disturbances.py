@@ -5,7 +5,10 @@ the **world** frame (ENU, N) and the moment in the **body** frame (FLU, N·m), a
 ``t_s`` (s, the plant's clock) and state ``x`` (13, ``quadcommon.state``). A source that is
 naturally written in the body frame (side force, drag) rotates its force into the world frame
 with the state's quaternion, so the sum of any sources is just the sum of their wrenches.
-The plant calls the faster ``components(t_s, s)``, the same wrench as six plain floats.
+The plant calls the faster ``components(t_s, s)``, the same wrench as six plain floats. The
+built-in sources write it once for any arithmetic: ``components(t_s, s, ops)`` takes its
+``sin`` and ``cos`` from ``ops`` (``math`` by default; ``casadi`` gives symbolic expressions,
+which the simulation study compiles into its plant step, docs/performance.md).
 
 The paper's simulation cases (Sec. IV-A) are sums of the registered sources below:
 
@@ -117,7 +120,7 @@ def _body_to_world(s: Sequence[float], bx: float, by: float, bz: float) -> Vec3:
 class _Source:
     """Mixin: ``wrench`` from ``components``."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
         raise NotImplementedError
 
     def wrench(self, t_s: float, x: np.ndarray) -> Wrench:
@@ -143,8 +146,8 @@ class RollMoment(_Source):
     offset_Nm: float = 6e-4
     """Constant part, N·m."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
-        mx = self.amplitude_Nm * math.sin(self.frequency_radps * t_s) + self.offset_Nm
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
+        mx = self.amplitude_Nm * ops.sin(self.frequency_radps * t_s) + self.offset_Nm
         return (0.0, 0.0, 0.0, mx, 0.0, 0.0)
 
 
@@ -169,10 +172,10 @@ class SideForce(_Source):
     frame: Frame = "body"
     """Frame whose y axis the force acts along: ``"body"`` (FLU) or ``"world"`` (ENU)."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
         fy = self.gain_N * (
-            math.sin(self.sin_frequency_radps * t_s)
-            + self.cos_weight * math.cos(self.cos_frequency_radps * t_s)
+            ops.sin(self.sin_frequency_radps * t_s)
+            + self.cos_weight * ops.cos(self.cos_frequency_radps * t_s)
             + self.ramp_per_s * t_s
         )
         return (*_force_in(self.frame, s, (0.0, fy, 0.0)), 0.0, 0.0, 0.0)
@@ -191,7 +194,7 @@ class QuadraticDrag(_Source):
     )
     """``C_d`` along body x, y, z, kg/m = N/(m/s)²."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
         vx, vy, vz, qw, qx, qy, qz = s[3:10]
         # v_b = Rᵀ v: rows of Rᵀ are the columns of R.
         ub = (
@@ -225,7 +228,7 @@ class ConstantForce(_Source):
     frame: Frame = "world"
     """``"world"`` (ENU, fixed in space) or ``"body"`` (FLU, turns with the vehicle)."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
         return (*_force_in(self.frame, s, self.force_N), 0.0, 0.0, 0.0)
 
 
@@ -237,7 +240,7 @@ class ConstantMoment(_Source):
     moment_body_Nm: Vec3 = (0.0, 0.0, 0.0)
     """Moment in the body frame (FLU), N·m."""
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
         return (0.0, 0.0, 0.0, *self.moment_body_Nm)
 
 
@@ -295,6 +298,22 @@ class DisturbanceSum:
         acc = [0.0] * 6
         for fn in fns:
             c = fn(t_s, s)
+            for i in range(6):
+                acc[i] += c[i]
+        return tuple(acc)  # type: ignore[return-value]
+
+    def symbolic_components(self, t_s, s: Sequence, ops) -> Components:
+        """:meth:`components` in the arithmetic of ``ops`` (``casadi``: SX expressions of
+        the symbols ``t_s`` and ``s``), summed in the same order. Raises TypeError for a
+        source that has only ``wrench`` or whose ``components`` takes no ``ops``."""
+        acc = [0.0] * 6
+        for source in self.sources:
+            fn = getattr(source, "components", None)
+            if fn is None:
+                raise TypeError(f"{type(source).__name__} has no components(t_s, s, ops)")
+            c = fn(t_s, s, ops=ops)
+            if len(self.sources) == 1:
+                return c
             for i in range(6):
                 acc[i] += c[i]
         return tuple(acc)  # type: ignore[return-value]

@@ -240,7 +240,11 @@ class Plant:
         ys = dopri5_step_floats(self._xdot, self.t_s, self._y.tolist(), self.dt_s)
         if not all(map(math.isfinite, ys)):
             raise FloatingPointError(f"plant state became non-finite at t={self.t_s:.4f} s")
-        y = np.array(ys)
+        self._take_step(np.array(ys))
+
+    def _take_step(self, y: np.ndarray) -> None:
+        """Make ``y``, one Dormand–Prince step from the current state, the state: its
+        quaternion renormalised, the clock advanced, pieces of payload due attached."""
         q = y[6:10]
         y[6:10] = q / math.sqrt(float(q @ q))
         self._y = y

@@ -43,6 +43,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 __all__ = [
     "CACHE_ENV_VAR",
@@ -51,6 +52,7 @@ __all__ = [
     "CodegenError",
     "CodegenStats",
     "CodegenUnavailableWarning",
+    "bind_buffers",
     "cache_dir",
     "cache_key",
     "compile_functions",
@@ -252,3 +254,21 @@ def _build(lib: Path, functions: Sequence[ca.Function], compiler: str, flags: Se
             raise CodegenError(f"compiling {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
         os.replace(tmp_lib, lib)
     STATS.compiled += 1
+
+
+def bind_buffers(fn: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
+    """A zero-argument evaluator of ``fn`` reading ``inputs`` and writing ``outputs`` in place."""
+    buf, evaluate = fn.buffer()
+    for name, arr in inputs.items():
+        i = fn.index_in(name)
+        if arr.size != fn.nnz_in(i):
+            raise ValueError(f"{fn.name()}: input {name} needs {fn.nnz_in(i)} numbers")
+        buf.set_arg(i, memoryview(arr))
+    for name, arr in outputs.items():
+        i = fn.index_out(name)
+        if arr.size != fn.nnz_out(i):
+            raise ValueError(f"{fn.name()}: output {name} needs {fn.nnz_out(i)} numbers")
+        buf.set_res(i, memoryview(arr))
+    # Keep the arrays alive as long as the evaluator.
+    evaluate.keep = (buf, inputs, outputs)
+    return evaluate

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.airframe import VehicleParams
-from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario
 from groundstation.control.loop import Controller
+from groundstation.experiments.compiled_plant import CompiledPlant
 from groundstation.metrics import TrackingMetrics, tracking_metrics
 from groundstation.reference import Trajectory, flat_to_state, sample_flat
 from quadcommon.state import POS
@@ -78,7 +78,7 @@ def run_flight(
             f"control period {controller.period_s} s is not a multiple of the plant step "
             f"{plant_dt_s} s"
         )
-    plant = Plant(vehicle, scenario, dt_s=plant_dt_s)
+    plant = CompiledPlant(vehicle, scenario, dt_s=plant_dt_s)  # bit for bit the Python plant
     if x0 is None:
         x0, _ = flat_to_state(trajectory.flat(0.0), vehicle.mass_kg, vehicle.inertia)
     plant.reset(np.asarray(x0, dtype=float), 0.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from groundstation.codegen import bind_buffers
 from groundstation.control.fallback import shift_rows
 from groundstation.control.ocp import OcpDefinition
 from groundstation.control.rti.condensing import condensing_functions
@@ -125,7 +126,7 @@ class CondensedQp:
         self.lam_h = np.zeros(n * nh)  # multipliers of h from the last QP, for ∇²(λᵀh)
         self.X_pred = np.zeros((n, nx))
         self.U_free, self.viol = np.zeros((n, nu)), np.zeros(1)
-        self._lin = _bind(
+        self._lin = bind_buffers(
             lin_map,
             {"x": self.X_lin, "u": self.U_lin, "p": self.params},
             {"x_next": self.F, "A": self.A, "B": self.B},
@@ -137,7 +138,7 @@ class CondensedQp:
         if nh:
             self.Hk, self.Jk = np.zeros((n, nh)), np.zeros((n * nu, nh))
             self.H_lag = np.zeros((n * nu, nu))
-            self._hlin = _bind(
+            self._hlin = bind_buffers(
                 hlin_map,
                 {"u": self.U_lin, "lam": self.lam_h},
                 {"h": self.Hk, "J": self.Jk, "H_lag": self.H_lag},
@@ -155,12 +156,12 @@ class CondensedQp:
             else:
                 self.nodes = np.zeros(lin_nodes_map.nnz_out(lin_nodes_map.index_out("nodes")))
                 lag_in["nodes"] = self.nodes
-                self._lin_nodes = _bind(
+                self._lin_nodes = bind_buffers(
                     lin_nodes_map,
                     {"x": self.X_lin, "u": self.U_lin, "p": self.params},
                     {"x_next": self.F, "A": self.A, "B": self.B, "nodes": self.nodes},
                 )
-            self._lag = _bind(lag_map, lag_in, {"L": self.L})
+            self._lag = bind_buffers(lag_map, lag_in, {"L": self.L})
             self._lag_part = None
             if lag_part_map is not None:
                 # Gathered inputs of the stages refreshed this step, and their blocks.
@@ -172,7 +173,7 @@ class CondensedQp:
                     if name != "p"
                 }
                 self.L_part = np.zeros((k, nw, nw))
-                self._lag_part = _bind(
+                self._lag_part = bind_buffers(
                     lag_part_map,
                     {"p": self.params} | self._part_in,
                     {"L": self.L_part},
@@ -189,7 +190,7 @@ class CondensedQp:
             self.lam_qp = np.zeros((n, nx))  # the last QP's multipliers: lam_qp[k] = λ_{k+1}
             self.Gv = np.zeros((n, nx + nu))
             self._lam_ok = False
-            self._adj = _bind(
+            self._adj = bind_buffers(
                 adj_map,
                 {"x": self.X_lin, "u": self.U_lin, "p": self.params, "lam": self.lam_qp},
                 {"x_next": self.F, "g": self.Gv},
@@ -205,18 +206,20 @@ class CondensedQp:
                 gains = {"K": np.zeros((n, nx, nu)), "S": np.zeros((n, nx, nx))}
                 gains["Minv"] = np.zeros((n, nu, nu))
                 out |= {"Quu": self.Quu, "lam": lam} | gains
-            self._riccati = _bind(compiled[riccati.name()], ric_data, out)
+            self._riccati = bind_buffers(compiled[riccati.name()], ric_data, out)
             self._riccati_vec = None
             if riccati_vec is not None:
                 vec_out = {"U": self.U_free, "X": self.X_pred, "viol": self.viol}
                 vec_out["lam"] = self.lam_qp
-                self._riccati_vec = _bind(compiled[riccati_vec.name()], ric_data | gains, vec_out)
+                self._riccati_vec = bind_buffers(
+                    compiled[riccati_vec.name()], ric_data | gains, vec_out
+                )
         if mode == "compiled":
             self.G = np.zeros(condense.nnz_out(condense.index_out("G")))
             outputs = {"H": self.H, "g": self.g, "G": self.G, "s": self.s, "a": self.a_nz}
             outputs |= {"lba": self.lba, "uba": self.uba}
-            self._condense = _bind(condense, data, outputs)
-            self._predict = _bind(
+            self._condense = bind_buffers(condense, data, outputs)
+            self._predict = bind_buffers(
                 predict, {"z": self.z, "G": self.G, "s": self.s}, {"X": self.X_pred}
             )
         else:
@@ -226,7 +229,7 @@ class CondensedQp:
         qp_in = {"h": self.H, "g": self.g, "a": self.a_nz, "lba": self.lba, "uba": self.uba}
         qp_in |= {"lbx": self.lbz, "ubx": self.ubz, "x0": self.z0}
         qp_out = {"x": self.z, "cost": self.cost, "lam_a": self.lam_a, "lam_x": self.lam_x}
-        self._solve_qp = _bind(self._qp, qp_in, qp_out)
+        self._solve_qp = bind_buffers(self._qp, qp_in, qp_out)
 
     def iterate(self, Xb, Ub, x0, Xr, Ur, params, first=True, shift_stages=None):
         """One QP at the linearization point (Xb, Ub). ``first``: the step's first QP, which
@@ -515,21 +518,3 @@ def _positive_definite(blocks: np.ndarray) -> bool:
     except np.linalg.LinAlgError:
         return False
     return True
-
-
-def _bind(fn: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]):
-    """A zero-argument evaluator of ``fn`` reading ``inputs`` and writing ``outputs`` in place."""
-    buf, evaluate = fn.buffer()
-    for name, arr in inputs.items():
-        i = fn.index_in(name)
-        if arr.size != fn.nnz_in(i):
-            raise ValueError(f"{fn.name()}: input {name} needs {fn.nnz_in(i)} numbers")
-        buf.set_arg(i, memoryview(arr))
-    for name, arr in outputs.items():
-        i = fn.index_out(name)
-        if arr.size != fn.nnz_out(i):
-            raise ValueError(f"{fn.name()}: output {name} needs {fn.nnz_out(i)} numbers")
-        buf.set_res(i, memoryview(arr))
-    # Keep the arrays alive as long as the evaluator.
-    evaluate.keep = (buf, inputs, outputs)
-    return evaluate
