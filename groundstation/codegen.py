@@ -188,6 +188,10 @@ def cache_key(
     return h.hexdigest()[:24]
 
 
+#: Libraries loaded in this process, by prefix, function objects and compile context.
+_LOADED: dict[tuple, tuple[tuple[ca.Function, ...], Path]] = {}
+
+
 def compile_functions(
     prefix: str,
     functions: Sequence[ca.Function],
@@ -219,8 +223,17 @@ def compile_functions(
         return dict(zip(names, functions, strict=True))
 
     flags = effective_flags(flags)
-    key = cache_key(functions, compiler, flags)
     directory = cache_dir()
+    # The same function objects again (a builder memoised per OCP): the library they were
+    # loaded from, without serialising them for the key (docs/performance.md).
+    seen_key = (prefix, tuple(map(id, functions)), compiler, flags, str(directory))
+    seen = _LOADED.get(seen_key)
+    if seen is not None and all(a is b for a, b in zip(seen[0], functions, strict=True)):
+        lib = seen[1]
+        if lib.is_file():
+            STATS.loaded_from_cache += 1
+            return {name: ca.external(name, str(lib)) for name in names}
+    key = cache_key(functions, compiler, flags)
     directory.mkdir(parents=True, exist_ok=True)
     lib = directory / f"{prefix}_{key}.so"
     if lib.is_file():
@@ -228,6 +241,9 @@ def compile_functions(
     else:
         _build(lib, functions, compiler, flags)
         STATS.keys.append(key)
+    _LOADED[seen_key] = (tuple(functions), lib)  # holds the functions, so ids stay theirs
+    while len(_LOADED) > 64:
+        _LOADED.pop(next(iter(_LOADED)))
     return {name: ca.external(name, str(lib)) for name in names}
 
 

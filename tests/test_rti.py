@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from groundstation import codegen
-from groundstation.control.mpc import FullStateMpc, MpcConfig
+from groundstation.control.mpc import FullStateMpc, MpcConfig, _shared_full_state_ocp
+from groundstation.control.rti.backend import _stage_functions
+from groundstation.control.rti.riccati import riccati_function
 from groundstation.models.knode_layout import KnodeLayout, pack_theta, unpack_theta
 from groundstation.models.nominal import NominalParams, quadrotor_xdot
 from groundstation.reference import Circle, reference_horizon
@@ -25,6 +27,14 @@ def tmp_cache(tmp_path, monkeypatch):
     """Compiled artefacts of these tests go to a temporary cache."""
     monkeypatch.setenv(codegen.CACHE_ENV_VAR, str(tmp_path / "codegen"))
     return tmp_path / "codegen"
+
+
+def forget_process_memos() -> None:
+    """What a new process starts without: the shared OCPs, stage, Riccati and loaded libraries."""
+    _shared_full_state_ocp.cache_clear()
+    _stage_functions.cache_clear()
+    riccati_function.cache_clear()
+    codegen._LOADED.clear()
 
 
 def random_theta(layout: KnodeLayout, seed: int = 0) -> np.ndarray:
@@ -143,10 +153,18 @@ def test_cache_is_reused_and_theta_is_a_parameter(tmp_cache):
     libs = sorted(tmp_cache.glob("*.so"))
     assert len(libs) == 2
     mtimes = [lib.stat().st_mtime_ns for lib in libs]
-    loaded = codegen.STATS.loaded_from_cache
+    # In the same process the second construction shares the first one's functions.
     second = FullStateMpc(c, NOMINAL, layout)
     assert codegen.STATS.compiled == before + 2, "second construction recompiled"
+    assert second.ocp is first.ocp
+    assert second._core.backend.stage_functions is first._core.backend.stage_functions
+    # A new process (the in-process memos cleared) loads both libraries from the cache.
+    forget_process_memos()
+    loaded = codegen.STATS.loaded_from_cache
+    second = FullStateMpc(c, NOMINAL, layout)
+    assert codegen.STATS.compiled == before + 2, "a new process recompiled"
     assert codegen.STATS.loaded_from_cache == loaded + 2
+    assert second._core.backend.stage_functions is not first._core.backend.stage_functions
     assert [lib.stat().st_mtime_ns for lib in libs] == mtimes
     # New weights are a parameter: a different answer, still nothing compiled.
     x_ref = np.tile(hover_state((0.3, 0.0, 1.0)), (9, 1))

@@ -96,6 +96,20 @@ def _mpc_config(parts: LevelParts, config_type: type, load: Callable):
     return config
 
 
+_HOVER_THRUST: dict[int, tuple[KnodeModel, np.ndarray, float]] = {}
+
+
+def _model_hover_thrust_N(knode: KnodeModel) -> float:
+    """The model's hover thrust at (0, 0, 1) m, once per model and weights in a process (a
+    study builds a controller per flight from one loaded model; torch takes tens of ms)."""
+    theta = np.asarray(knode.theta)
+    hit = _HOVER_THRUST.get(id(knode))
+    if hit is None or hit[0] is not knode or not np.array_equal(hit[1], theta):
+        thrust = hover_thrust_N(knode, (0.0, 0.0, 1.0))
+        hit = _HOVER_THRUST[id(knode)] = (knode, theta.copy(), thrust)
+    return hit[2]
+
+
 class FullStateLevel:
     """The simulation study's level (module docstring)."""
 
@@ -201,7 +215,7 @@ class FullStateLevel:
         reference_mass_kg = nominal.mass_kg
         if parts.knode is not None:
             # The model's own hover mass (FullStateLevel.reference_mass_kg).
-            reference_mass_kg = hover_thrust_N(parts.knode, (0.0, 0.0, 1.0)) / nominal.gravity_mps2
+            reference_mass_kg = _model_hover_thrust_N(parts.knode) / nominal.gravity_mps2
         mpc_config = _mpc_config(parts, MpcConfig, load_mpc_config)
         l1 = None
         if parts.l1_config is not None:

@@ -41,6 +41,7 @@ problem, so iterated to convergence they agree.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -210,6 +211,15 @@ def align_quaternions(q_ref_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Public full-state MPC
 # ---------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=16)
+def _shared_full_state_ocp(
+    config: MpcConfig, nominal: NominalParams, layout: KnodeLayout | None
+) -> OcpDefinition:
+    """:func:`build_full_state_ocp`, one OCP object per (config, nominal, layout) in a
+    process: the back-end's functions are memoised per OCP object (``cached_per_ocp``)."""
+    return build_full_state_ocp(config, nominal, layout)
+
+
 class FullStateMpc(MpcDiagnosticsMixin):
     """Eq. (4) on the 13-state quadrotor: nominal, KNODE, or KNODE + L1 (*Int* variant).
 
@@ -230,7 +240,7 @@ class FullStateMpc(MpcDiagnosticsMixin):
         self.nominal = nominal
         self.layout = layout
         self.with_l1 = with_l1
-        self.ocp = build_full_state_ocp(config, nominal, layout)
+        self.ocp = _shared_full_state_ocp(config, nominal, layout)
         hover = np.array([nominal.mass_kg * nominal.gravity_mps2, 0.0, 0.0, 0.0])
         hover[0] = float(np.clip(hover[0], config.thrust_min_N, config.thrust_max_N))
         self._core = MpcCore(self.ocp, config, hover, config.period_s, clock=clock)

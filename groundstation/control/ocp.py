@@ -14,6 +14,8 @@ The full-state MPC (``groundstation.control.mpc``) and the acceleration MPC
 
 from __future__ import annotations
 
+import functools
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -24,7 +26,7 @@ import numpy as np
 
 from groundstation.control.solver_settings import SolverSettings
 
-__all__ = ["Backend", "BackendResult", "OcpDefinition", "rk4_discretize"]
+__all__ = ["Backend", "BackendResult", "OcpDefinition", "cached_per_ocp", "rk4_discretize"]
 
 
 @dataclass(frozen=True)
@@ -122,3 +124,31 @@ class Backend(Protocol):
         """QPs handed to a QP solver since construction (None: the back-end has no such
         counter)."""
         ...
+
+
+def cached_per_ocp(maxsize: int = 16):
+    """Memoise ``fn(ocp, *args, **kwargs)`` per OCP object and hashable arguments, the
+    ``maxsize`` most recent. An :class:`OcpDefinition` holds arrays and callables, so it is
+    keyed by identity (and held by the cache, so that its id is not reused). A study builds
+    a controller per flight from one shared OCP, whose symbolic functions are then built
+    once per process (docs/performance.md, "Simulation sweep")."""
+
+    def decorate(fn):
+        cache: OrderedDict = OrderedDict()
+
+        @functools.wraps(fn)
+        def wrapper(ocp, *args, **kwargs):
+            key = (id(ocp), args, tuple(sorted(kwargs.items())))
+            hit = cache.get(key)
+            if hit is None or hit[0] is not ocp:
+                hit = (ocp, fn(ocp, *args, **kwargs))
+                cache[key] = hit
+                if len(cache) > maxsize:
+                    cache.popitem(last=False)
+            cache.move_to_end(key)
+            return hit[1]
+
+        wrapper.cache_clear = cache.clear
+        return wrapper
+
+    return decorate

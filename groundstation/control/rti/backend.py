@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from groundstation.codegen import compile_functions
-from groundstation.control.ocp import BackendResult, OcpDefinition
+from groundstation.codegen import cache_dir, compile_functions, effective_flags, find_compiler
+from groundstation.control.ocp import BackendResult, OcpDefinition, cached_per_ocp
 from groundstation.control.rti.condensed_qp import CondensedQp
 from groundstation.control.rti.linearization import (
     lagrangian_backward,
@@ -35,77 +36,18 @@ class RtiBackend:
         self.step_tol = float(settings.rti_step_tol)
         self.damping = float(settings.rti_step_damping)
         self.hessian = settings.rti_hessian
-        n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
+        nx = ocp.nx
 
-        # --- stage linearization, compiled once and cached on disk ---------------------------
-        lin = stage_linearization(ocp)
-        lin_map = lin.map(f"{ocp.name}_lin_map", "serial", n, [2], [])
-        hlin_map = None
-        if ocp.constraint is not None:
-            u = ca.SX.sym("u", nu)
-            hu = ocp.constraint(u)
-            lam = ca.SX.sym("lam", ocp.nh)
-            # The constraint's share of the Lagrangian Hessian, ∇²(λᵀh): Gauss–Newton covers
-            # the cost only, and without this term SQP zig-zags along a curved constraint
-            # such as the acceleration ball ‖a‖² ≤ a_max².
-            hlin = ca.Function(
-                f"{ocp.name}_hlin",
-                [u, lam],
-                [
-                    hu,
-                    ca.densify(ca.jacobian(hu, u)),
-                    ca.densify(ca.hessian(ca.dot(lam, hu), u)[0]),
-                ],
-                ["u", "lam"],
-                ["h", "J", "H_lag"],
-            )
-            hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
-        n_fresh = settings.rti_hessian_stages
-        jacobians = settings.rti_jacobians
-        # Later QPs that keep the first QP's Jacobians evaluate the dynamics and the adjoint
-        # λᵀ∂F/∂(x, u) (one reverse sweep), for the gradient correction.
-        adj_map = None
-        if jacobians == "first_qp":
-            xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", ocp.n_params)
-            lams = ca.SX.sym("lam", nx)
-            xn = ocp.dynamics(xs, us, ps)
-            adj = ca.Function(
-                f"{ocp.name}_adj",
-                [xs, us, ps, lams],
-                [xn, ca.gradient(ca.dot(lams, xn), ca.vertcat(xs, us))],
-                ["x", "u", "p", "lam"],
-                ["x_next", "g"],
-            )
-            adj_map = adj.map(f"{ocp.name}_adj_map", "serial", n, [2], [])
-        lag_map = lin_nodes_map = lag_part_map = None
-        if self.hessian == "lagrangian" and ocp.xdot is not None:
-            # The step's first QP linearizes with the nodes that the Hessian's backward sweep
-            # reads, so the forward pass through the network is not repeated.
-            lin_nodes = rk4_linearization(ocp, with_nodes=True)
-            lin_nodes_map = lin_nodes.map(f"{ocp.name}_lin_nodes_map", "serial", n, [2], [])
-            lag_map = lagrangian_backward(ocp).map(f"{ocp.name}_lag_back_map", "serial", n, [2], [])
-        elif self.hessian == "lagrangian":
-            lag_map = lagrangian_hessian(ocp).map(f"{ocp.name}_lag_hess_map", "serial", n, [2], [])
-        if lag_map is not None and n_fresh is not None and n_fresh < n:
-            # The same sweep over the n_fresh stages a step evaluates afresh.
-            single = (
-                lagrangian_backward(ocp) if lin_nodes_map is not None else lagrangian_hessian(ocp)
-            )
-            lag_part_map = single.map(f"{ocp.name}_lag_part{n_fresh}", "serial", n_fresh, [2], [])
+        # Built once per OCP and settings in a process; the buffers below are this back-end's.
+        fns = _stage_functions(ocp, settings, *_compile_context(settings))
+        self.stage_functions = fns.compiled
+        lin_map, hlin_map, lag_map = fns.lin_map, fns.hlin_map, fns.lag_map
+        lin_nodes_map, lag_part_map, adj_map = fns.lin_nodes_map, fns.lag_part_map, fns.adj_map
 
         def compile_all(functions: list[ca.Function], prefix: str) -> dict[str, ca.Function]:
             enabled, flags = bool(settings.codegen), tuple(settings.codegen_flags)
             return compile_functions(prefix, functions, enabled=enabled, flags=flags)
 
-        # Two libraries: the stage functions (they hold the model, so a new network layout
-        # or nominal mass recompiles them) and, for the condensed path, the structure
-        # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
-        mapped = (lin_map, hlin_map, lag_map, lin_nodes_map, lag_part_map, adj_map)
-        stage = compile_all([f for f in mapped if f is not None], ocp.name)
-        self.stage_functions = stage
-        lin_map, hlin_map, lag_map, lin_nodes_map, lag_part_map, adj_map = (
-            None if f is None else stage[f.name()] for f in mapped
-        )
         if settings.qp_solver in CONDENSED_SOLVERS:
             mode = settings.rti_condensing
             if mode == "auto":  # measured: see CondensedQp._numpy_condense
@@ -135,7 +77,7 @@ class RtiBackend:
         self._u_scale = np.where(np.isfinite(half_range), half_range, 1.0)
         self._u0_iterates: list[np.ndarray] = []  # the last step's u_0 before and after each QP
         if backup != "none" and backup != settings.qp_solver:
-            self.backup_qp = SparseQp(ocp, backup, lin_map, hlin_map)
+            self.backup_qp = _backup_qp(ocp, settings, *_compile_context(settings))
 
     @property
     def qp_solver_calls(self) -> int | None:
@@ -197,3 +139,104 @@ class RtiBackend:
                 status = "converged"
                 break
         return BackendResult(Xb.T.copy(), Ub.T.copy(), True, status, done)
+
+
+@dataclass(frozen=True)
+class _StageFunctions:
+    """The compiled stage functions of one OCP, mapped over its horizon (None: not used)."""
+
+    compiled: dict[str, ca.Function]
+    lin_map: ca.Function
+    hlin_map: ca.Function | None
+    lag_map: ca.Function | None
+    lin_nodes_map: ca.Function | None
+    lag_part_map: ca.Function | None
+    adj_map: ca.Function | None
+
+
+def _compile_context(settings: SolverSettings) -> tuple:
+    """What decides which library the stage functions load: compiler, flags, cache."""
+    codegen = bool(settings.codegen)
+    compiler = find_compiler() if codegen else None
+    flags = effective_flags(tuple(settings.codegen_flags)) if codegen else ()
+    return compiler, flags, str(cache_dir()) if codegen else None
+
+
+@cached_per_ocp()
+def _stage_functions(ocp: OcpDefinition, settings: SolverSettings, *context) -> _StageFunctions:
+    """Build, compile (cached on disk) and load the stage functions for ``settings``; once
+    per OCP, settings and compile context in a process (``cached_per_ocp``)."""
+    n, nx, nu = ocp.horizon_steps, ocp.nx, ocp.nu
+    hessian = settings.rti_hessian
+    lin = stage_linearization(ocp)
+    lin_map = lin.map(f"{ocp.name}_lin_map", "serial", n, [2], [])
+    hlin_map = None
+    if ocp.constraint is not None:
+        u = ca.SX.sym("u", nu)
+        hu = ocp.constraint(u)
+        lam = ca.SX.sym("lam", ocp.nh)
+        # The constraint's share of the Lagrangian Hessian, ∇²(λᵀh): Gauss–Newton covers
+        # the cost only, and without this term SQP zig-zags along a curved constraint
+        # such as the acceleration ball ‖a‖² ≤ a_max².
+        hlin = ca.Function(
+            f"{ocp.name}_hlin",
+            [u, lam],
+            [
+                hu,
+                ca.densify(ca.jacobian(hu, u)),
+                ca.densify(ca.hessian(ca.dot(lam, hu), u)[0]),
+            ],
+            ["u", "lam"],
+            ["h", "J", "H_lag"],
+        )
+        hlin_map = hlin.map(f"{ocp.name}_hlin_map", "serial", n, [], [])
+    n_fresh = settings.rti_hessian_stages
+    jacobians = settings.rti_jacobians
+    # Later QPs that keep the first QP's Jacobians evaluate the dynamics and the adjoint
+    # λᵀ∂F/∂(x, u) (one reverse sweep), for the gradient correction.
+    adj_map = None
+    if jacobians == "first_qp":
+        xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", ocp.n_params)
+        lams = ca.SX.sym("lam", nx)
+        xn = ocp.dynamics(xs, us, ps)
+        adj = ca.Function(
+            f"{ocp.name}_adj",
+            [xs, us, ps, lams],
+            [xn, ca.gradient(ca.dot(lams, xn), ca.vertcat(xs, us))],
+            ["x", "u", "p", "lam"],
+            ["x_next", "g"],
+        )
+        adj_map = adj.map(f"{ocp.name}_adj_map", "serial", n, [2], [])
+    lag_map = lin_nodes_map = lag_part_map = None
+    if hessian == "lagrangian" and ocp.xdot is not None:
+        # The step's first QP linearizes with the nodes that the Hessian's backward sweep
+        # reads, so the forward pass through the network is not repeated.
+        lin_nodes = rk4_linearization(ocp, with_nodes=True)
+        lin_nodes_map = lin_nodes.map(f"{ocp.name}_lin_nodes_map", "serial", n, [2], [])
+        lag_map = lagrangian_backward(ocp).map(f"{ocp.name}_lag_back_map", "serial", n, [2], [])
+    elif hessian == "lagrangian":
+        lag_map = lagrangian_hessian(ocp).map(f"{ocp.name}_lag_hess_map", "serial", n, [2], [])
+    if lag_map is not None and n_fresh is not None and n_fresh < n:
+        # The same sweep over the n_fresh stages a step evaluates afresh.
+        single = lagrangian_backward(ocp) if lin_nodes_map is not None else lagrangian_hessian(ocp)
+        lag_part_map = single.map(f"{ocp.name}_lag_part{n_fresh}", "serial", n_fresh, [2], [])
+
+    # Two libraries: the stage functions (they hold the model, so a new network layout
+    # or nominal mass recompiles them) and, for the condensed path, the structure
+    # functions (Riccati, condensing), which depend only on N, nx, nu, weights, bounds.
+    mapped = (lin_map, hlin_map, lag_map, lin_nodes_map, lag_part_map, adj_map)
+    compiled = compile_functions(
+        ocp.name,
+        [f for f in mapped if f is not None],
+        enabled=bool(settings.codegen),
+        flags=tuple(settings.codegen_flags),
+    )
+    return _StageFunctions(compiled, *(None if f is None else compiled[f.name()] for f in mapped))
+
+
+@cached_per_ocp()
+def _backup_qp(ocp: OcpDefinition, settings: SolverSettings, *context) -> SparseQp:
+    """The sparse back-up QP of ``settings`` on the stage functions: it keeps no state
+    between its calls, so the back-ends of one OCP in a process share it."""
+    fns = _stage_functions(ocp, settings, *context)
+    return SparseQp(ocp, settings.qp_backup_solver, fns.lin_map, fns.hlin_map)

@@ -6,12 +6,13 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from groundstation.control.ocp import OcpDefinition
+from groundstation.control.ocp import OcpDefinition, cached_per_ocp
 from groundstation.control.rti.structure import stage_data_symbols, structure_tag
 
 __all__ = ["riccati_function"]
 
 
+@cached_per_ocp()
 def riccati_function(
     ocp: OcpDefinition, lagrangian: bool = False, reuse_gains: bool = False
 ) -> ca.Function:
