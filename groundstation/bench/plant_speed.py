@@ -1,10 +1,11 @@
 """``groundstation bench plant``: plant steps per second (median of several repeats).
 
 Cases: the bare rigid body (``nominal``), the heaviest configuration (Case 3's three sources
-plus a hanging 2 g payload), the rotor path (``step_rotors``), and for comparison the same
-Dormand–Prince step driven by a NumPy derivative (small-array maths with J⁻¹ precomputed: what
-the float-arithmetic derivative of ``Plant`` replaces) and by the validating NumPy reference
-``rigid_body_xdot``. Wall-clock numbers on a shared machine
+plus a hanging 2 g payload), the simulation study's compiled step beside the Python one
+(``compiled_*``, ``python_*``: nominal and Case 3), the rotor path (``step_rotors``), and for
+comparison the same Dormand–Prince step driven by a NumPy derivative (small-array maths with
+J⁻¹ precomputed: what the float-arithmetic derivative of ``Plant`` replaces) and by the
+validating NumPy reference ``rigid_body_xdot``. Wall-clock numbers on a shared machine
 are noisy; compare ratios measured in one run.
 """
 
@@ -23,6 +24,7 @@ from firmware_sim.physics.rigid_body import rigid_body_xdot
 from firmware_sim.physics.rotors import allocate
 from firmware_sim.plant import Plant
 from firmware_sim.scenario import Scenario, load_scenario
+from groundstation.experiments.compiled_plant import CompiledPlant
 from quadcommon.integrators import dopri5_step
 from quadcommon.rotation import omega_matrix, quat_to_rotmat
 from quadcommon.state import GRAVITY_MPS2, hover_state
@@ -67,6 +69,14 @@ def run(json_path: str | None = None, n_steps: int = N_STEPS, repeats: int = REP
     u_heavy = u * (vehicle.mass_kg + 0.002) / vehicle.mass_kg
     results["case3_payload"] = _rate(lambda: plant_heavy.step(u_heavy), n_steps, repeats)
 
+    # The simulation study's plant: the same steps, compiled (bit for bit the Python plant).
+    for name, scenario in (("nominal", Scenario.nominal()), ("case3", case3)):
+        python, compiled = Plant(vehicle, scenario), CompiledPlant(vehicle, scenario)
+        python.reset(x0)
+        compiled.reset(x0)
+        results[f"python_{name}"] = _rate(lambda p=python: p.step(u), n_steps, repeats)
+        results[f"compiled_{name}"] = _rate(lambda p=compiled: p.step(u), n_steps, repeats)
+
     plant_rot = Plant(vehicle, Scenario.nominal())
     plant_rot.reset(x0)
     w = allocate(u, vehicle.rotor)
@@ -99,7 +109,8 @@ def run(json_path: str | None = None, n_steps: int = N_STEPS, repeats: int = REP
         run_numpy(lambda t, x: rigid_body_xdot(x, u, m, J)), n_steps // 4, repeats
     )
     results["flight_7500_steps_s"] = {
-        k: 7500.0 / results[k]["median_steps_per_s"] for k in ("nominal", "case3_payload")
+        k: 7500.0 / results[k]["median_steps_per_s"]
+        for k in ("nominal", "case3_payload", "compiled_nominal", "compiled_case3")
     }
     if json_path:
         with open(json_path, "w") as fh:
