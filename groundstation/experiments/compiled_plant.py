@@ -9,7 +9,10 @@ compiled with gcc (:mod:`groundstation.codegen`, cached on disk). Built without 
 on-the-fly simplification and compiled at ``-O2 -ffp-contract=off`` for the x86-64 baseline,
 the C code performs the same IEEE-754 operations in the same order and calls the same ``sin``
 and ``cos``; the quaternion is renormalised by the Python plant's own code afterwards. The
-two plants agree bit for bit (``tests/test_compiled_plant.py``).
+two plants agree bit for bit (``tests/test_compiled_plant.py``). A flags override
+(``$L1KNODE_CODEGEN_FLAGS``) replaces these flags, as for every compiled library; with one
+that lets gcc fuse multiply-adds (``-march=native`` without ``-ffp-contract=off``) the two
+agree to rounding only.
 
 Only a vehicle without a payload is compiled (the payload's attach schedule and cable are
 Python): a scenario with a payload, a disturbance source that has only ``wrench``, or a
@@ -101,7 +104,8 @@ class CompiledPlant(Plant):
 
     @property
     def compiled(self) -> bool:
-        """Whether the steps run compiled (False: a payload or an uncompilable source)."""
+        """Whether the steps run compiled (False: a payload, an uncompilable source or no C
+        compiler)."""
         return self._step_fn is not None
 
     def _advance(self) -> None:
