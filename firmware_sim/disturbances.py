@@ -280,6 +280,9 @@ def components_function(d: Disturbance) -> Callable[[float, Sequence[float]], Co
     return slow
 
 
+_NO_OPS: dict = {}  # the plant's float path passes nothing more (read-only)
+
+
 @dataclass(frozen=True)
 class DisturbanceSum:
     """The sum of several sources (no sources: no disturbance, the null object)."""
@@ -289,31 +292,20 @@ class DisturbanceSum:
     def __post_init__(self) -> None:
         object.__setattr__(self, "_fns", tuple(components_function(d) for d in self.sources))
 
-    def components(self, t_s: float, s: Sequence[float]) -> Components:
+    def components(self, t_s: float, s: Sequence[float], ops=math) -> Components:
+        """The sources' components summed in order; with ``ops`` other than ``math`` (e.g.
+        ``casadi``: SX expressions of the symbols ``t_s`` and ``s``) each source computes
+        in its arithmetic, and one that takes no ``ops`` (a ``wrench``-only source) raises
+        TypeError."""
         fns = self._fns  # type: ignore[attr-defined]
         if not fns:
             return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        kw = _NO_OPS if ops is math else {"ops": ops}
         if len(fns) == 1:
-            return fns[0](t_s, s)
+            return fns[0](t_s, s, **kw)
         acc = [0.0] * 6
         for fn in fns:
-            c = fn(t_s, s)
-            for i in range(6):
-                acc[i] += c[i]
-        return tuple(acc)  # type: ignore[return-value]
-
-    def symbolic_components(self, t_s, s: Sequence, ops) -> Components:
-        """:meth:`components` in the arithmetic of ``ops`` (``casadi``: SX expressions of
-        the symbols ``t_s`` and ``s``), summed in the same order. Raises TypeError for a
-        source that has only ``wrench`` or whose ``components`` takes no ``ops``."""
-        acc = [0.0] * 6
-        for source in self.sources:
-            fn = getattr(source, "components", None)
-            if fn is None:
-                raise TypeError(f"{type(source).__name__} has no components(t_s, s, ops)")
-            c = fn(t_s, s, ops=ops)
-            if len(self.sources) == 1:
-                return c
+            c = fn(t_s, s, **kw)
             for i in range(6):
                 acc[i] += c[i]
         return tuple(acc)  # type: ignore[return-value]

@@ -225,14 +225,13 @@ def compile_functions(
     flags = effective_flags(flags)
     directory = cache_dir()
     # The same function objects again (a builder memoised per OCP): the library they were
-    # loaded from, without serialising them for the key (docs/performance.md).
+    # loaded from, without serialising them for the key (docs/performance.md). The entry
+    # holds the functions, so their ids are not reused while it exists.
     seen_key = (prefix, tuple(map(id, functions)), compiler, flags, str(directory))
     seen = _LOADED.get(seen_key)
-    if seen is not None and all(a is b for a, b in zip(seen[0], functions, strict=True)):
-        lib = seen[1]
-        if lib.is_file():
-            STATS.loaded_from_cache += 1
-            return {name: ca.external(name, str(lib)) for name in names}
+    if seen is not None and seen[1].is_file():
+        STATS.loaded_from_cache += 1
+        return {name: ca.external(name, str(seen[1])) for name in names}
     key = cache_key(functions, compiler, flags)
     directory.mkdir(parents=True, exist_ok=True)
     lib = directory / f"{prefix}_{key}.so"

@@ -104,7 +104,7 @@ def _model_hover_thrust_N(knode: KnodeModel) -> float:
     study builds a controller per flight from one loaded model; torch takes tens of ms)."""
     theta = np.asarray(knode.theta)
     hit = _HOVER_THRUST.get(id(knode))
-    if hit is None or hit[0] is not knode or not np.array_equal(hit[1], theta):
+    if hit is None or not np.array_equal(hit[1], theta):  # the model held: its id stays
         thrust = hover_thrust_N(knode, (0.0, 0.0, 1.0))
         hit = _HOVER_THRUST[id(knode)] = (knode, theta.copy(), thrust)
     return hit[2]

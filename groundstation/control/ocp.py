@@ -140,8 +140,8 @@ def cached_per_ocp(maxsize: int = 16):
         def wrapper(ocp, *args, **kwargs):
             key = (id(ocp), args, tuple(sorted(kwargs.items())))
             hit = cache.get(key)
-            if hit is None or hit[0] is not ocp:
-                hit = (ocp, fn(ocp, *args, **kwargs))
+            if hit is None:
+                hit = (ocp, fn(ocp, *args, **kwargs))  # the OCP held: its id stays its own
                 cache[key] = hit
                 if len(cache) > maxsize:
                     cache.popitem(last=False)

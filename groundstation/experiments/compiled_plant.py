@@ -57,7 +57,7 @@ def plant_step_function(plant: Plant) -> ca.Function | None:
     def xdot(ts, s):
         if null:
             return body.xdot(s, eta, tx, ty, tz)
-        return body.xdot(s, eta, tx, ty, tz, *dist.symbolic_components(ts, s, ca))
+        return body.xdot(s, eta, tx, ty, tz, *dist.components(ts, s, ca))
 
     # CasADi folds constants on the fly, c1 * (c2 * x) -> (c1 c2) x, which rounds otherwise
     # than the Python plant; off while the step is built (the option is process-wide).

@@ -39,7 +39,8 @@ class RtiBackend:
         nx = ocp.nx
 
         # Built once per OCP and settings in a process; the buffers below are this back-end's.
-        fns = _stage_functions(ocp, settings, *_compile_context(settings))
+        context = _compile_context(settings)
+        fns = _stage_functions(ocp, settings, *context)
         self.stage_functions = fns.compiled
         lin_map, hlin_map, lag_map = fns.lin_map, fns.hlin_map, fns.lag_map
         lin_nodes_map, lag_part_map, adj_map = fns.lin_nodes_map, fns.lag_part_map, fns.adj_map
@@ -77,7 +78,7 @@ class RtiBackend:
         self._u_scale = np.where(np.isfinite(half_range), half_range, 1.0)
         self._u0_iterates: list[np.ndarray] = []  # the last step's u_0 before and after each QP
         if backup != "none" and backup != settings.qp_solver:
-            self.backup_qp = _backup_qp(ocp, settings, *_compile_context(settings))
+            self.backup_qp = _backup_qp(ocp, settings, *context)
 
     @property
     def qp_solver_calls(self) -> int | None:
